@@ -1,0 +1,161 @@
+"""Instrument configuration: one TOML file, validated by pydantic.
+
+Every section has defaults that describe the built-in simulated instrument, so ``load_config(None)`` (and
+``omm3d`` without ``--config``) runs a complete simulated head. A real head overrides the backends and ports::
+
+    [camera]
+    backend = "genicam"
+    cti = "/opt/vendor/lib/producer.cti"
+    device = "0"
+    [stage]
+    backend = "gcs"
+    port = "/dev/ttyUSB0"
+    baudrate = 115200
+    [light]
+    backend = "pe"
+    port = "/dev/ttyUSB1"
+    baudrate = 57600
+
+Unknown keys are errors (a misspelt ``baudrate`` must not silently fall back to the default).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CameraConfig(_Section):
+    backend: Literal["genicam", "simulated"] = "simulated"
+    cti: str | None = Field(None, description="Path of the vendor's GenTL producer (.cti); genicam backend only.")
+    device: str = Field("0", description="Serial number, device id, or index in the producer's device list.")
+    exposure_us: float = Field(2000.0, gt=0)
+    gain_db: float = Field(0.0, ge=0)
+    pixel_format: Literal["Mono8", "Mono10", "Mono12", "Mono16"] = "Mono8"
+    timeout_s: float = Field(5.0, gt=0, description="Longest wait for one frame.")
+
+    @model_validator(mode="after")
+    def _genicam_needs_cti(self) -> "CameraConfig":
+        if self.backend == "genicam" and not self.cti:
+            raise ValueError("camera.cti: the genicam backend needs the path of a GenTL producer (.cti)")
+        return self
+
+
+class StageConfig(_Section):
+    backend: Literal["gcs", "simulated"] = "simulated"
+    port: str | None = Field(None, description="pyserial URL: /dev/ttyUSB0, socket://host:50000, loop://, a pty.")
+    baudrate: int = Field(115200, gt=0)
+    timeout_s: float = Field(1.0, gt=0, description="Longest wait for one answer from the controller.")
+    min_um: float | None = Field(None, description="Soft travel limit; defaults to the controller's TMN?.")
+    max_um: float | None = Field(None, description="Soft travel limit; defaults to the controller's TMX?.")
+    velocity_um_s: float | None = Field(None, gt=0, description="Set at connection; controller default if unset.")
+    settle_s: float = Field(0.0, ge=0, description="Extra wait after on-target, for mechanics the servo misses.")
+    home_timeout_s: float = Field(60.0, gt=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> "StageConfig":
+        if self.backend == "gcs" and not self.port:
+            raise ValueError("stage.port: the gcs backend needs a serial port or pyserial URL")
+        if self.min_um is not None and self.max_um is not None and self.min_um >= self.max_um:
+            raise ValueError(f"stage.min_um ({self.min_um}) must be below stage.max_um ({self.max_um})")
+        return self
+
+
+class LightConfig(_Section):
+    backend: Literal["pe", "simulated"] = "simulated"
+    port: str | None = Field(None, description="pyserial URL of the LED controller.")
+    baudrate: int = Field(57600, gt=0)
+    timeout_s: float = Field(1.0, gt=0)
+
+    @model_validator(mode="after")
+    def _pe_needs_port(self) -> "LightConfig":
+        if self.backend == "pe" and not self.port:
+            raise ValueError("light.port: the pe backend needs a serial port or pyserial URL")
+        return self
+
+
+class MlaConfig(_Section):
+    """Micro-lens array in front of the sensor (autostereoscopic head). Defaults: seed 001, Table 1."""
+
+    pitch_um: float = Field(150.0, gt=0)
+    focal_length_um: float = Field(5600.0, gt=0)
+    packing: Literal["rectangular", "hexagonal"] = "rectangular"
+    rotation_deg: float = 0.0
+
+
+class OpticsConfig(_Section):
+    """Imaging optics. ``px_um`` (object-side pixel size) follows from sensor pixel and magnification."""
+
+    kind: Literal["microscope", "autostereoscopic"] = "microscope"
+    sensor_pixel_um: float = Field(3.45, gt=0)
+    magnification: float = Field(5.0, gt=0)
+    na: float = Field(0.28, gt=0, lt=1)
+    wavelength_um: float = Field(0.55, gt=0)
+    mla: MlaConfig | None = None
+
+    @property
+    def px_um(self) -> float:
+        return self.sensor_pixel_um / self.magnification
+
+
+class SimulatorConfig(_Section):
+    """The simulated instrument: what is under the lens and how the machine shakes. Used by simulated backends."""
+
+    surface: Literal["step", "spherical_cap", "pyramids", "v_grooves", "ball_and_wire", "tilted_plane", "file"] = (
+        "pyramids"
+    )
+    surface_file: str | None = Field(None, description="Height map (.npy or .tiff, µm) when surface = 'file'.")
+    height_um: float = Field(100.0, gt=0, description="Characteristic height of the built-in surfaces.")
+    sensor_width: int = Field(768, gt=0)
+    sensor_height: int = Field(576, gt=0)
+    vibration_rms_px: float = Field(0.0, ge=0, description="Machine vibration as frame jitter, RMS in pixels.")
+    read_noise_e: float = Field(3.0, ge=0)
+    full_well_e: float = Field(10000.0, gt=0)
+    seed: int = 0
+
+
+class CalibrationConfig(_Section):
+    version: str = Field("uncalibrated", description="Recorded with every measurement that uses this calibration.")
+    z_scale: float = Field(1.0, gt=0, description="Multiplies measured heights (from a step-height standard).")
+    z_offset_um: float = 0.0
+
+
+class InstrumentConfig(_Section):
+    name: str = "omm3d simulated head"
+    camera: CameraConfig = CameraConfig()
+    stage: StageConfig = StageConfig()
+    light: LightConfig = LightConfig()
+    optics: OpticsConfig = OpticsConfig()
+    simulator: SimulatorConfig = SimulatorConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+
+
+class ConfigError(ValueError):
+    """The configuration file is missing, not TOML, or not valid; the message names file and field."""
+
+
+def load_config(path: str | Path | None) -> InstrumentConfig:
+    """Read and validate an instrument configuration; ``None`` gives the built-in simulated instrument."""
+    if path is None:
+        return InstrumentConfig()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return InstrumentConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}" for err in exc.errors()
+        )
+        raise ConfigError(f"{path}: {problems}") from None

@@ -1,0 +1,256 @@
+"""The measuring head as one object: camera, Z-stage and light, composed from the configuration.
+
+Only one client drives the hardware at a time: a job (or a CLI command) takes :meth:`Instrument.session`, which
+holds the hardware lock for its duration. Status and emergency stop never take the lock, so an operator can always
+see the head and stop it, even while a job holds it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Iterator
+
+from drivers.camera.base import Camera
+from drivers.config import InstrumentConfig
+from drivers.errors import DeviceError
+from drivers.light.base import Light
+from drivers.stage.base import Stage
+
+
+class InstrumentBusy(DeviceError):
+    """Another client holds the hardware."""
+
+
+class EmergencyStopped(DeviceError):
+    """The emergency stop was pressed; the hardware is stopped and dark until :meth:`Instrument.reset` is called."""
+
+
+@dataclass
+class DeviceHealth:
+    ok: bool
+    message: str = ""
+
+
+@dataclass
+class InstrumentStatus:
+    name: str
+    owner: str | None
+    emergency_stopped: bool
+    emergency_reason: str
+    stage: dict | None
+    light: dict | None
+    camera: dict | None
+    health: dict[str, DeviceHealth] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class Instrument:
+    """Camera, stage and light of one head, with one hardware lock and an emergency stop.
+
+    Parameters
+    ----------
+    config
+        The validated configuration (kept for optics, limits and calibration).
+    camera, stage, light
+        Open or unopened devices; :meth:`open` opens them.
+    simulator
+        The simulated world behind simulated backends (ground truth for tests), or ``None`` on real hardware.
+    """
+
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        camera: Camera,
+        stage: Stage,
+        light: Light,
+        simulator: object | None = None,
+    ) -> None:
+        self.config = config
+        self.camera = camera
+        self.stage = stage
+        self.light = light
+        self.simulator = simulator
+        self._lock = threading.Lock()
+        self._owner: str | None = None
+        self._estop = threading.Event()
+        self._estop_reason = ""
+
+    @classmethod
+    def from_config(cls, config: InstrumentConfig) -> "Instrument":
+        """Build the devices the configuration names (not yet opened)."""
+        stage = _make_stage(config)
+        light = _make_light(config)
+        simulator = None
+        if config.camera.backend == "genicam":
+            from drivers.camera.genicam import GenicamCamera
+
+            camera: Camera = GenicamCamera(config.camera.cti, device=config.camera.device,
+                                           timeout_s=config.camera.timeout_s)
+        else:
+            from drivers.camera.simulated import SimulatedCamera
+            from drivers.sim import world_from_config
+
+            simulator = world_from_config(config.optics, config.simulator)
+            camera = SimulatedCamera(simulator, z_source=stage.position_um, illumination=_illumination_of(light))
+        return cls(config, camera, stage, light, simulator)
+
+    # -- lifecycle -------------------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open all devices and apply the configured camera settings and stage velocity."""
+        self.stage.open()
+        self.light.open()
+        self.camera.open()
+        cam = self.config.camera
+        self.camera.configure(exposure_us=cam.exposure_us, gain_db=cam.gain_db, pixel_format=cam.pixel_format)
+        if self.config.stage.velocity_um_s is not None:
+            self.stage.set_velocity_um_s(self.config.stage.velocity_um_s)
+
+    def close(self) -> None:
+        """Leave the hardware safe (light off, stage stopped) and disconnect; best effort on every device."""
+        self._safe_state()
+        for device in (self.camera, self.light, self.stage):
+            try:
+                device.close()
+            except DeviceError:
+                pass
+
+    def __enter__(self) -> "Instrument":
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- ownership -------------------------------------------------------------------------------------------
+    @contextmanager
+    def session(self, owner: str, timeout_s: float = 0.0) -> Iterator["Instrument"]:
+        """Hold the hardware for ``owner`` (a job id, ``"cli"``).
+
+        Raises :class:`InstrumentBusy` naming the current owner if the lock is not free within ``timeout_s``, and
+        :class:`EmergencyStopped` while the emergency stop is latched. On exit, normal or not, the light is
+        switched off and the stage stopped, so a failed job leaves the head safe.
+        """
+        self.check_not_stopped()
+        acquired = self._lock.acquire(timeout=timeout_s) if timeout_s > 0 else self._lock.acquire(blocking=False)
+        if not acquired:
+            raise InstrumentBusy(f"the hardware is in use by {self._owner}", device="instrument")
+        self._owner = owner
+        try:
+            yield self
+        finally:
+            self._safe_state()
+            self._owner = None
+            self._lock.release()
+
+    @property
+    def owner(self) -> str | None:
+        return self._owner
+
+    # -- emergency stop --------------------------------------------------------------------------------------
+    def emergency_stop(self, reason: str = "emergency stop") -> None:
+        """Stop the stage, switch the light off and abort acquisition, from any thread and any state.
+
+        The stop latches: a running job sees :class:`EmergencyStopped` at its next :meth:`check_not_stopped`,
+        and no new session starts until :meth:`reset`.
+        """
+        self._estop_reason = reason
+        self._estop.set()
+        self._safe_state()
+
+    def reset(self) -> None:
+        """Release the emergency-stop latch."""
+        self._estop.clear()
+        self._estop_reason = ""
+
+    def check_not_stopped(self) -> None:
+        """Raise :class:`EmergencyStopped` if the emergency stop is latched; jobs call this between steps."""
+        if self._estop.is_set():
+            raise EmergencyStopped(self._estop_reason or "emergency stop", device="instrument")
+
+    @property
+    def emergency_stopped(self) -> bool:
+        return self._estop.is_set()
+
+    def _safe_state(self) -> None:
+        # Each device separately: a dead camera must not keep the stage moving or the light on.
+        for action in (self.stage.stop, self.light.off, self.camera.stop):
+            try:
+                action()
+            except DeviceError:
+                pass
+
+    # -- status ----------------------------------------------------------------------------------------------
+    def status(self) -> InstrumentStatus:
+        """A snapshot of every device; a device that does not answer is reported unhealthy, not raised."""
+        health: dict[str, DeviceHealth] = {}
+
+        def probe(name: str, read: Callable[[], dict]) -> dict | None:
+            try:
+                value = read()
+            except DeviceError as exc:
+                health[name] = DeviceHealth(False, str(exc))
+                return None
+            health[name] = DeviceHealth(True)
+            return value
+
+        stage = probe("stage", lambda: asdict(self.stage.status()))
+        light = probe("light", lambda: {ch: asdict(st) for ch, st in self.light.state().items()})
+        camera = probe("camera", lambda: {"info": asdict(self.camera.info()),
+                                          "settings": asdict(self.camera.settings()),
+                                          "acquiring": self.camera.is_acquiring()})
+        return InstrumentStatus(
+            name=self.config.name,
+            owner=self._owner,
+            emergency_stopped=self.emergency_stopped,
+            emergency_reason=self._estop_reason,
+            stage=stage,
+            light=light,
+            camera=camera,
+            health=health,
+        )
+
+    def settle(self) -> None:
+        """Wait the configured extra settle time after the stage reports on target."""
+        if self.config.stage.settle_s > 0:
+            time.sleep(self.config.stage.settle_s)
+
+
+def _make_stage(config: InstrumentConfig) -> Stage:
+    if config.stage.backend == "gcs":
+        from drivers.stage.gcs import GcsStage
+
+        return GcsStage(config.stage.port, baudrate=config.stage.baudrate, timeout_s=config.stage.timeout_s,
+                        min_um=config.stage.min_um, max_um=config.stage.max_um)
+    from drivers.stage.simulated import SimulatedStage
+
+    return SimulatedStage(min_um=config.stage.min_um, max_um=config.stage.max_um)
+
+
+def _make_light(config: InstrumentConfig) -> Light:
+    if config.light.backend == "pe":
+        from drivers.light.pe import PeLight
+
+        return PeLight(config.light.port, baudrate=config.light.baudrate, timeout_s=config.light.timeout_s)
+    from drivers.light.simulated import SimulatedLight
+
+    return SimulatedLight()
+
+
+def _illumination_of(light: Light) -> Callable[[], float]:
+    """What the simulated camera sees of the light: the sum over lit channels of intensity/100.
+
+    The simulated light models the LEDs' rise time itself; for a real controller the set values are all we know.
+    """
+    model_output = getattr(light, "illumination", None)
+    if callable(model_output):
+        return model_output
+
+    def from_state() -> float:
+        return sum(st.intensity_pct / 100.0 for st in light.state().values() if st.on)
+
+    return from_state
