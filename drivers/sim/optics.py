@@ -1,0 +1,175 @@
+"""Conventional (focus-variation) microscope optics: depth-variant defocus with a diffraction floor.
+
+Convention: the stage coordinate ``z_um`` is the height of the focal plane in the surface's height coordinates,
+so a surface point of height ``h`` is in focus when ``z_um == h`` and its defocus is ``dz = z_um - h``.
+
+Blur model (object space). A point at defocus ``dz`` is spread over the geometric blur disc of radius
+``R = |dz| tan(asin(NA))``, whose second moment per axis is ``R^2 / 4``; diffraction adds the Airy core,
+approximated by a Gaussian of ``sigma_d = 0.21 lambda / NA`` (Zhang, Zerubia & Olivo-Marin 2007, the paraxial
+widefield fit). The point-spread function is taken Gaussian with ``sigma^2 = sigma_d^2 + R^2 / 4``. The resulting
+depth of field ``lambda / NA^2 + e / (M NA)`` is ~9.5 µm at the defaults (NA 0.28, 0.55 µm, 3.45 µm pixels, 5x).
+
+Rendering (the layered "scatter" model). Each pixel's blur width falls between two precomputed levels of a
+geometric ladder ``sigma_l = sigma_d * r^l``; the pixel's radiance is split between the two levels by linear
+interpolation in sigma, each level's layer is blurred once (through an image pyramid for wide blurs) and the
+layers are summed. Light from an out-of-focus neighbour therefore spills over an in-focus edge, as it does in a
+real microscope (seed 002, section 2), and a flat surface renders exactly as one Gaussian blur. What is not
+modelled: occlusion (a high point does not hide what lies behind its blur cone), aberrations, slope-dependent
+reflectance, the non-Gaussian ring structure of defocus PSFs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from drivers.sim.surfaces import Surface
+
+# Three levels per octave of blur: a linear mix of Gaussians whose widths differ by 2^(1/3) is within a few per
+# cent of the Gaussian in between, well below what focus measures resolve.
+LEVEL_RATIO = 2.0 ** (1.0 / 3.0)
+# Beyond this sigma (px) a blur runs on a 2^k-times reduced image; below it directly.
+_DIRECT_SIGMA_PX = 2.5
+
+
+@dataclass(frozen=True)
+class MicroscopeOptics:
+    """Imaging optics of the focus-variation head.
+
+    Parameters
+    ----------
+    na
+        Object-side numerical aperture (seed 001, Table 1: 0.28).
+    magnification
+        Lateral magnification onto the sensor.
+    sensor_pixel_um
+        Sensor pixel pitch (3.45 µm, seed 001 Table 1). Object-side pixel: ``px_um = sensor_pixel_um /
+        magnification`` (0.69 µm at the defaults).
+    wavelength_um
+        Illumination centre wavelength.
+    vignetting
+        Relative irradiance lost at the image corners (0 = none), falling off as the squared radius.
+    """
+
+    na: float = 0.28
+    magnification: float = 5.0
+    sensor_pixel_um: float = 3.45
+    wavelength_um: float = 0.55
+    vignetting: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.na < 1.0:
+            raise ValueError(f"na must be in (0, 1), got {self.na!r}")
+        for name in ("magnification", "sensor_pixel_um", "wavelength_um"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if not 0.0 <= self.vignetting < 1.0:
+            raise ValueError(f"vignetting must be in [0, 1), got {self.vignetting!r}")
+
+    @property
+    def px_um(self) -> float:
+        return self.sensor_pixel_um / self.magnification
+
+    @property
+    def diffraction_sigma_um(self) -> float:
+        return 0.21 * self.wavelength_um / self.na
+
+    @property
+    def depth_of_field_um(self) -> float:
+        """Classical total depth of field ``lambda / NA^2 + e / (M NA)``."""
+        return self.wavelength_um / self.na**2 + self.sensor_pixel_um / (self.magnification * self.na)
+
+    def blur_sigma_um(self, defocus_um: np.ndarray | float) -> np.ndarray:
+        """Gaussian PSF width (object space, µm) at the given defocus (µm)."""
+        tan_theta = self.na / np.sqrt(1.0 - self.na**2)
+        geometric = np.abs(np.asarray(defocus_um, dtype=np.float64)) * tan_theta / 2.0
+        return np.sqrt(self.diffraction_sigma_um**2 + geometric**2)
+
+
+def gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian blur of a float32 image, through a 2^k pyramid when ``sigma_px`` is wide.
+
+    Downsampling by ``f`` (area average) and upsampling (bilinear) add a variance of about ``f^2 / 4`` px^2, which
+    is taken off the blur done at the reduced size. The image is padded to a multiple of ``f`` so the reduced grid
+    stays aligned with the full one.
+    """
+    if sigma_px <= _DIRECT_SIGMA_PX:
+        return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT101)
+    f = 2 ** int(np.floor(np.log2(sigma_px / 1.25)))
+    h, w = image.shape
+    pad_y, pad_x = (-h) % f, (-w) % f
+    padded = cv2.copyMakeBorder(image, 0, pad_y, 0, pad_x, cv2.BORDER_REFLECT101) if pad_x or pad_y else image
+    hp, wp = padded.shape
+    small = cv2.resize(padded, (wp // f, hp // f), interpolation=cv2.INTER_AREA)
+    residual = np.sqrt(max((sigma_px / f) ** 2 - 0.25, 0.25))
+    small = cv2.GaussianBlur(small, (0, 0), residual, borderType=cv2.BORDER_REFLECT101)
+    big = cv2.resize(small, (wp, hp), interpolation=cv2.INTER_LINEAR)
+    return big[:h, :w]
+
+
+class DefocusRenderer:
+    """Noise-free image (relative irradiance, albedo units) of one surface through one set of optics.
+
+    Build once per surface; :meth:`render` then costs one blur per blur level that the slice needs.
+
+    Parameters
+    ----------
+    surface
+        The surface; its ``px_um`` must equal ``optics.px_um`` (the surface is sampled on the sensor grid).
+    optics
+        The microscope.
+    """
+
+    def __init__(self, surface: Surface, optics: MicroscopeOptics) -> None:
+        if not np.isclose(surface.px_um, optics.px_um, rtol=1e-6):
+            raise ValueError(
+                f"surface.px_um ({surface.px_um}) differs from optics.px_um ({optics.px_um} = sensor_pixel_um / "
+                "magnification); build the surface at the optics' sampling"
+            )
+        self.surface = surface
+        self.optics = optics
+        self._albedo = np.ascontiguousarray(surface.albedo, dtype=np.float32)
+        self._height = surface.height_um.astype(np.float32)
+        self._sigma0_px = optics.diffraction_sigma_um / optics.px_um
+        self._gain = _vignetting_map(surface.shape, optics.vignetting)
+
+    def level_index(self, z_um: float) -> np.ndarray:
+        """Fractional blur-level index per pixel at stage height ``z_um`` (0 = diffraction limited)."""
+        sigma_px = self.optics.blur_sigma_um(z_um - self._height).astype(np.float32) / np.float32(self.optics.px_um)
+        u = np.log(sigma_px / np.float32(self._sigma0_px)) / np.float32(np.log(LEVEL_RATIO))
+        return np.maximum(u, 0.0, out=u)  # rounding can dip a hair below the diffraction floor
+
+    def render(self, z_um: float) -> np.ndarray:
+        """(H, W) float32 irradiance at stage height ``z_um``, 1.0 for a white pixel on axis."""
+        u = self.level_index(float(z_um))
+        # Linear interpolation in sigma between the two enclosing levels.
+        lower = np.floor(u).astype(np.int32)
+        sig_lo = self._sigma0_px * LEVEL_RATIO ** lower.astype(np.float32)
+        frac = (self._sigma0_px * LEVEL_RATIO**u - sig_lo) / (sig_lo * (LEVEL_RATIO - 1.0))
+        upper_part = (self._albedo * frac).astype(np.float32)
+        lower_part = self._albedo - upper_part
+        out = np.zeros_like(self._albedo)
+        lo_min, lo_max = int(lower.min()), int(lower.max())
+        for level in range(lo_min, lo_max + 2):
+            layer = np.zeros_like(self._albedo)
+            if level <= lo_max:
+                np.copyto(layer, lower_part, where=lower == level)
+            if level - 1 >= lo_min:
+                np.add(layer, upper_part, out=layer, where=lower == level - 1)
+            sigma = self._sigma0_px * LEVEL_RATIO**level
+            out += gaussian_blur(layer, sigma)
+        if self._gain is not None:
+            out *= self._gain
+        return out
+
+
+def _vignetting_map(shape: tuple[int, int], vignetting: float) -> np.ndarray | None:
+    if vignetting == 0.0:
+        return None
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    r2 = ((x - (w - 1) / 2) ** 2 + (y - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+    return (1.0 - vignetting * r2).astype(np.float32)
