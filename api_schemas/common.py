@@ -1,0 +1,47 @@
+"""Models shared by every resource: errors, pagination."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Model(BaseModel):
+    """Base of every API model: unknown fields are errors, so a misspelt option never silently falls back."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class FieldError(Model):
+    field: str = Field(description="Dotted path of the offending field in the request, e.g. `z_um.step`.")
+    message: str = Field(description="What is wrong with it.")
+
+
+class ErrorResponse(Model):
+    """Body of every 4xx/5xx answer."""
+
+    detail: str = Field(description="One line an operator can act on; names the field for validation errors.")
+    errors: list[FieldError] = Field(default_factory=list, description="Each invalid field, for forms.")
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{
+            "detail": "z_um.step: Input should be greater than 0",
+            "errors": [{"field": "z_um.step", "message": "Input should be greater than 0"}],
+        }]},
+    )
+
+
+def error_responses(*codes: int) -> dict[int | str, dict]:
+    """OpenAPI ``responses=`` entry documenting the given error codes with :class:`ErrorResponse`."""
+    meaning = {
+        400: "Malformed request (bad header, unreadable upload).",
+        401: "No API key, or an unknown or revoked one.",
+        403: "The key's role does not allow this.",
+        404: "No such resource.",
+        409: "Conflict: the hardware is in use by a job, the job is already finished, or an idempotency key was "
+             "reused with a different request.",
+        413: "Upload larger than the configured limit.",
+        422: "Invalid request; `detail` names the field.",
+        503: "The instrument is emergency-stopped or not available.",
+    }
+    return {code: {"model": ErrorResponse, "description": meaning[code]} for code in codes}

@@ -1,0 +1,249 @@
+"""Job specifications (a union discriminated on ``kind``) and the job resource.
+
+A new kind (``burst``, ...) is one more model with its own ``kind`` literal added to :data:`JobSpec`; clients that
+switch on ``kind`` keep working.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from enum import Enum
+from typing import Annotated, Literal, Union
+
+from pydantic import AfterValidator, Discriminator, Field, Tag, field_validator, model_validator
+
+from api_schemas.common import Model
+
+MAX_SLICES = 1000
+"""Most slices one job may acquire or process (a 768x576 Mono8 stack of that size is ~440 MB)."""
+MIN_SLICES = 3
+"""Fewest slices focus processing can work with (sub-step interpolation needs a neighbour either side)."""
+
+
+class ZRange(Model):
+    """Evenly spaced stage heights from ``start`` towards ``stop`` (inclusive when it falls on the grid)."""
+
+    start: float = Field(description="First stage height, µm.", examples=[0.0])
+    stop: float = Field(description="Last stage height, µm; below `start` sweeps downwards.", examples=[200.0])
+    step: float = Field(gt=0, description="Distance between slices, µm (always positive).", examples=[6.0])
+
+    @model_validator(mode="after")
+    def _finite_and_bounded(self) -> "ZRange":
+        for name in ("start", "stop", "step"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number of micrometres")
+        count = self.count()
+        if count < MIN_SLICES:
+            raise ValueError(f"the range gives {count} slice(s); at least {MIN_SLICES} are needed")
+        if count > MAX_SLICES:
+            raise ValueError(f"the range gives {count} slices; at most {MAX_SLICES} are allowed")
+        return self
+
+    def count(self) -> int:
+        # Counted before the positions are materialised: a 1 nm step over a metre must be refused, not allocated.
+        return int(math.floor(abs(self.stop - self.start) / self.step + 1e-9)) + 1
+
+    def positions(self) -> list[float]:
+        sign = 1.0 if self.stop >= self.start else -1.0
+        return [self.start + sign * i * self.step for i in range(self.count())]
+
+
+def _z_shape(value: object) -> str:
+    return "list" if isinstance(value, (list, tuple)) else "range"
+
+
+def _check_z_list(value: ZRange | list[float]) -> ZRange | list[float]:
+    if isinstance(value, ZRange):
+        return value
+    if not all(math.isfinite(z) for z in value):
+        raise ValueError("every stage height must be a finite number of micrometres")
+    if len(value) < MIN_SLICES:
+        raise ValueError(f"{len(value)} slice(s) given; at least {MIN_SLICES} are needed")
+    if len(value) > MAX_SLICES:
+        raise ValueError(f"{len(value)} slices given; at most {MAX_SLICES} are allowed")
+    steps = [b - a for a, b in zip(value, value[1:])]
+    if not (all(d > 0 for d in steps) or all(d < 0 for d in steps)):
+        raise ValueError("stage heights must be strictly increasing or strictly decreasing (no repeats)")
+    return value
+
+
+ZPositions = Annotated[
+    Union[Annotated[ZRange, Tag("range")], Annotated[list[float], Tag("list")]],
+    Discriminator(_z_shape),
+    AfterValidator(_check_z_list),
+    Field(description="Stage heights in µm: `{start, stop, step}` or an explicit, strictly monotonic list.",
+          examples=[{"start": 0, "stop": 200, "step": 6}, [0, 5, 10, 20, 40]]),
+]
+
+
+def z_positions(z: ZRange | list[float]) -> list[float]:
+    """The stage heights, µm, in acquisition order."""
+    return z.positions() if isinstance(z, ZRange) else list(z)
+
+
+Output = Literal["sff", "eff"]
+
+
+class Region(Model):
+    """A rectangle of the depth map, in pixels."""
+
+    x: int = Field(ge=0, description="Left column, px.")
+    y: int = Field(ge=0, description="Top row, px.")
+    width: int = Field(gt=0, description="Width, px.")
+    height: int = Field(gt=0, description="Height, px.")
+
+
+class StepHeight(Model):
+    """Step height as the difference of the median heights of two regions: ``measure - reference``."""
+
+    reference: Region = Field(description="Region on the reference level (e.g. the substrate).")
+    measure: Region = Field(description="Region on the level to measure (e.g. the top of the step).")
+
+
+class ProcessingOptions(Model):
+    """How the stack becomes depth. The defaults are the seeds' pipeline."""
+
+    focus_measure: Literal["tenengrad", "mlap", "sml", "glv", "tenv"] = Field(
+        "tenengrad", description="Per-pixel sharpness: Tenengrad (Sobel), modified Laplacian, sum-modified "
+                                 "Laplacian, gray-level variance, Tenengrad variance.")
+    window_px: int = Field(9, ge=1, le=63, description="Side of the box that aggregates the focus measure, px; odd.")
+    interpolation: Literal["gaussian", "quadratic", "none"] = Field(
+        "gaussian", description="Sub-step interpolation of the focus-curve peak.")
+    refine: bool = Field(True, description="Guided-filter refinement and outlier removal (seeds 000/001).")
+    min_confidence: float = Field(0.5, ge=0, lt=1, description="Points with a flatter focus curve are invalid.")
+    eff_high: float = Field(0.8, gt=0, le=1, description="Edge from focus: upper hysteresis threshold, fraction.")
+    eff_low: float = Field(0.4, gt=0, le=1, description="Edge from focus: lower hysteresis threshold, fraction.")
+    step_height: StepHeight | None = Field(None, description="Also report a step height between two regions.")
+
+    @field_validator("window_px")
+    @classmethod
+    def _odd(cls, value: int) -> int:
+        if value % 2 == 0:
+            raise ValueError(f"must be odd, got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _thresholds_ordered(self) -> "ProcessingOptions":
+        if self.eff_low > self.eff_high:
+            raise ValueError(f"eff_low ({self.eff_low}) must not exceed eff_high ({self.eff_high})")
+        return self
+
+
+class _SpecBase(Model):
+    outputs: list[Output] = Field(["sff"], min_length=1, description="`sff` dense depth, `eff` edge depth.")
+    processing: ProcessingOptions = Field(default_factory=ProcessingOptions)
+
+    @field_validator("outputs")
+    @classmethod
+    def _unique_outputs(cls, value: list[str]) -> list[str]:
+        if len(set(value)) != len(value):
+            raise ValueError("each output may be named once")
+        return value
+
+
+class ZSweepSpec(_SpecBase):
+    """Acquire a focus stack on the instrument and process it."""
+
+    kind: Literal["zsweep"] = "zsweep"
+    z_um: ZPositions
+    exposure_us: float | None = Field(None, gt=0, description="Exposure time, µs; the configured one if unset.")
+    gain_db: float | None = Field(None, ge=0, description="Analog gain, dB; the configured one if unset.")
+    light: dict[str, Annotated[float, Field(ge=0, le=100)]] | None = Field(
+        None, description="Intensity per LED channel, %, e.g. `{\"A\": 40}`; other channels off. "
+                          "Unset: the light is left as it is.")
+    settle_s: float | None = Field(None, ge=0, le=10, description="Extra wait after on-target, s; configured if unset.")
+
+    model_config = {"json_schema_extra": {"examples": [
+        {"kind": "zsweep", "z_um": {"start": 0, "stop": 200, "step": 6}, "exposure_us": 2000,
+         "light": {"A": 40}, "outputs": ["sff", "eff"]},
+        {"kind": "zsweep", "z_um": [0, 5, 10, 20, 40], "outputs": ["sff"]},
+    ]}}
+
+
+class ProcessSpec(_SpecBase):
+    """Process an uploaded stack (multi-page TIFF or `.npy`, K x H x W) taken at the given heights."""
+
+    kind: Literal["process"] = "process"
+    upload: str = Field(description="Id of an upload (`POST /api/v1/uploads`).")
+    z_um: ZPositions
+    px_um: float | None = Field(None, gt=0, description="Lateral pixel size, µm; the instrument's if unset.")
+
+    model_config = {"json_schema_extra": {"examples": [
+        {"kind": "process", "upload": "u_3f2a9c1d0b7e", "z_um": [0, 6, 12, 18], "outputs": ["sff", "eff"]},
+    ]}}
+
+
+class ReprocessSpec(_SpecBase):
+    """Run processing again on the stored raw data of a finished job, with new options."""
+
+    kind: Literal["reprocess"] = "reprocess"
+    job: str = Field(description="Id of the job whose raw data is processed.")
+
+    model_config = {"json_schema_extra": {"examples": [
+        {"kind": "reprocess", "job": "j_000042_5d1c", "outputs": ["eff"], "processing": {"window_px": 5}},
+    ]}}
+
+
+JobSpec = Annotated[Union[ZSweepSpec, ProcessSpec, ReprocessSpec], Field(discriminator="kind")]
+"""Everything ``POST /api/v1/jobs`` accepts."""
+
+HARDWARE_KINDS = frozenset({"zsweep"})
+"""Kinds that need the instrument (and so wait for it); the others run on stored data."""
+
+
+class JobState(str, Enum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    cancelled = "cancelled"
+    interrupted = "interrupted"
+
+    @property
+    def finished(self) -> bool:
+        return self not in (JobState.queued, JobState.running)
+
+
+class Progress(Model):
+    phase: Literal["queued", "acquiring", "processing", "writing", "done"] = Field(
+        "queued", description="What the job is doing now.")
+    done: int = Field(0, ge=0, description="Slices acquired (or processed) so far.")
+    total: int = Field(0, ge=0, description="Slices in the job.")
+    fraction: float = Field(0.0, ge=0, le=1, description="Overall progress, 0..1.")
+
+
+class Job(Model):
+    """A job as the API reports it."""
+
+    id: str
+    kind: str
+    state: JobState
+    spec: JobSpec
+    created_at: datetime = Field(description="UTC.")
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    progress: Progress
+    error: str | None = Field(None, description="Why the job failed, was cancelled or interrupted.")
+    warnings: list[str] = Field(default_factory=list)
+    url: str = Field(description="This resource.")
+    events_url: str = Field(description="Server-Sent Events of this job.")
+    results_url: str = Field(description="Listing of the job's result files.")
+
+
+class JobPage(Model):
+    items: list[Job]
+    total: int = Field(description="Jobs matching the filter.")
+    limit: int
+    offset: int
+    next: str | None = Field(None, description="URL of the next page, if any.")
+
+
+class JobEvent(Model):
+    """The data of one Server-Sent Event; the SSE `event:` field repeats `type`."""
+
+    type: Literal["state", "progress", "warning"]
+    job: str
+    state: JobState
+    progress: Progress
+    message: str | None = Field(None, description="The warning or error text, when there is one.")

@@ -1,0 +1,96 @@
+"""The data directory on disk, and atomic writes.
+
+Layout::
+
+    DATA_DIR/omm3d.sqlite           job records, results index, uploads, API keys
+    DATA_DIR/jobs/ID/job.json       the job's full settings, the instrument configuration, software versions
+    DATA_DIR/jobs/ID/raw/           frame_0000.tiff ... and acquisition.json (positions read back, timestamps)
+    DATA_DIR/jobs/ID/results/       depth.tiff, points.ply, report.json ...
+    DATA_DIR/uploads/ID/stack.EXT   uploaded stacks
+
+Every data file is written to a temporary name in the same directory and renamed into place, so a crash never
+leaves a half-written file under a final name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import BinaryIO, Iterator
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+
+def safe_name(name: str, *, what: str = "name") -> str:
+    """``name`` if it is a plain file name (no separators, no ``..``, no hidden files); ``ValueError`` otherwise."""
+    if not _SAFE_NAME.match(name) or ".." in name:
+        raise ValueError(f"{what}: {name!r} is not a plain file name")
+    return name
+
+
+@contextmanager
+def atomic_open(path: Path) -> Iterator[BinaryIO]:
+    """Open a temporary file beside ``path`` for binary writing; on success fsync and rename it to ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    with atomic_open(path) as handle:
+        handle.write(data)
+
+
+def write_json(path: Path, value: object) -> None:
+    write_bytes(path, json.dumps(value, indent=2, default=str).encode("utf-8"))
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+class DataDir:
+    """Paths inside the data directory."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        (self.root / "jobs").mkdir(parents=True, exist_ok=True)
+        (self.root / "uploads").mkdir(parents=True, exist_ok=True)
+
+    def job(self, job_id: str) -> Path:
+        return self.root / "jobs" / safe_name(job_id, what="job")
+
+    def raw(self, job_id: str) -> Path:
+        return self.job(job_id) / "raw"
+
+    def results(self, job_id: str) -> Path:
+        return self.job(job_id) / "results"
+
+    def result(self, job_id: str, name: str) -> Path:
+        return self.results(job_id) / safe_name(name, what="result")
+
+    def upload(self, upload_id: str) -> Path:
+        return self.root / "uploads" / safe_name(upload_id, what="upload")
+
+    def upload_stack(self, upload_id: str, fmt: str) -> Path:
+        return self.upload(upload_id) / f"stack.{fmt}"
