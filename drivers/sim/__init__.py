@@ -10,15 +10,19 @@ from drivers.sim.sensor import SensorModel
 from drivers.sim.stack import FocusStack, render_focus_stack
 from drivers.sim.surfaces import Surface
 from drivers.sim.vibration import Vibration, VibrationSpectrum
+from drivers.sim.world import SimWorld, WorldFrame, world_from_config
 
 __all__ = [
     "DefocusRenderer",
     "FocusStack",
     "MicroscopeOptics",
     "SensorModel",
+    "SimWorld",
     "Surface",
     "Vibration",
     "VibrationSpectrum",
+    "WorldFrame",
     "render_focus_stack",
     "surfaces",
+    "world_from_config",
 ]

@@ -20,10 +20,12 @@ reflectance, the non-Gaussian ring structure of defocus PSFs.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy import fft
 
 from drivers.sim.surfaces import Surface
 
@@ -32,6 +34,10 @@ from drivers.sim.surfaces import Surface
 LEVEL_RATIO = 2.0 ** (1.0 / 3.0)
 # Beyond this sigma (px) a blur runs on a 2^k-times reduced image; below it directly.
 _DIRECT_SIGMA_PX = 2.5
+# Servo jitter of a settled stage is tens of nanometres, far below the depth of field: views whose stage heights
+# differ by less than this share one rendering.
+Z_REUSE_UM = 0.05
+_WORKERS = min(4, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)
@@ -88,6 +94,9 @@ class MicroscopeOptics:
         geometric = np.abs(np.asarray(defocus_um, dtype=np.float64)) * tan_theta / 2.0
         return np.sqrt(self.diffraction_sigma_um**2 + geometric**2)
 
+    def renderer(self, surface: Surface) -> "DefocusRenderer":
+        return DefocusRenderer(surface, self)
+
 
 def gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
     """Gaussian blur of a float32 image, through a 2^k pyramid when ``sigma_px`` is wide.
@@ -135,6 +144,16 @@ class DefocusRenderer:
         self._height = surface.height_um.astype(np.float32)
         self._sigma0_px = optics.diffraction_sigma_um / optics.px_um
         self._gain = _vignetting_map(surface.shape, optics.vignetting)
+        self._cached_z: float | None = None
+        self._cached: np.ndarray | None = None
+
+    def render_view(self, z_um: float, offset_px: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        """:meth:`render` with the object displaced by ``offset_px`` (dx, dy); reuses the last rendering when the
+        stage has not moved by :data:`Z_REUSE_UM`. Not thread-safe (the caller serialises)."""
+        z = float(z_um)
+        if self._cached_z is None or abs(z - self._cached_z) >= Z_REUSE_UM:
+            self._cached, self._cached_z = self.render(z), z
+        return shift_image(self._cached, *offset_px)
 
     def level_index(self, z_um: float) -> np.ndarray:
         """Fractional blur-level index per pixel at stage height ``z_um`` (0 = diffraction limited)."""
@@ -164,6 +183,27 @@ class DefocusRenderer:
         if self._gain is not None:
             out *= self._gain
         return out
+
+
+def shift_image(image: np.ndarray, dx_px: float, dy_px: float) -> np.ndarray:
+    """Move an image's content by (+dx, +dy) pixels, exactly for band-limited content (a Fourier phase ramp).
+
+    Interpolating kernels (bicubic, Lanczos) bend the phase near Nyquist, which sub-pixel registration and
+    multi-frame super-resolution notice; the rendered images are band-limited by the diffraction floor, so the
+    Fourier shift is the honest one. The image is reflection-padded first, so what enters at a border is the mirror
+    of what was there, not the opposite border.
+    """
+    if dx_px == 0.0 and dy_px == 0.0:
+        return image
+    h, w = image.shape
+    m = int(np.ceil(max(abs(dx_px), abs(dy_px)))) + 8
+    big_h, big_w = fft.next_fast_len(h + 2 * m, real=True), fft.next_fast_len(w + 2 * m, real=True)
+    padded = cv2.copyMakeBorder(image.astype(np.float32, copy=False), m, big_h - h - m, m, big_w - w - m,
+                                cv2.BORDER_REFLECT101)
+    spectrum = fft.rfft2(padded, workers=_WORKERS)
+    spectrum *= np.exp(-2j * np.pi * fft.fftfreq(big_h) * dy_px).astype(np.complex64)[:, None]
+    spectrum *= np.exp(-2j * np.pi * fft.rfftfreq(big_w) * dx_px).astype(np.complex64)[None, :]
+    return fft.irfft2(spectrum, s=(big_h, big_w), workers=_WORKERS)[m:m + h, m:m + w]
 
 
 def _vignetting_map(shape: tuple[int, int], vignetting: float) -> np.ndarray | None:

@@ -4,18 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import os
-
-import cv2
 import numpy as np
-from scipy import fft
 
-from drivers.sim.optics import DefocusRenderer, MicroscopeOptics
+from drivers.sim.optics import DefocusRenderer, MicroscopeOptics, shift_image
 from drivers.sim.sensor import SensorModel
 from drivers.sim.surfaces import Surface
 from drivers.sim.vibration import Vibration, VibrationSpectrum
-
-_WORKERS = min(4, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)
@@ -48,27 +42,6 @@ class FocusStack:
     offsets_px: np.ndarray
     textured: np.ndarray
     bit_depth: int
-
-
-def shift_image(image: np.ndarray, dx_px: float, dy_px: float) -> np.ndarray:
-    """Move an image's content by (+dx, +dy) pixels, exactly for band-limited content (a Fourier phase ramp).
-
-    Interpolating kernels (bicubic, Lanczos) bend the phase near Nyquist, which sub-pixel registration and
-    multi-frame super-resolution notice; the rendered images are band-limited by the diffraction floor, so the
-    Fourier shift is the honest one. The image is reflection-padded first, so what enters at a border is the mirror
-    of what was there, not the opposite border.
-    """
-    if dx_px == 0.0 and dy_px == 0.0:
-        return image
-    h, w = image.shape
-    m = int(np.ceil(max(abs(dx_px), abs(dy_px)))) + 8
-    big_h, big_w = fft.next_fast_len(h + 2 * m, real=True), fft.next_fast_len(w + 2 * m, real=True)
-    padded = cv2.copyMakeBorder(image.astype(np.float32, copy=False), m, big_h - h - m, m, big_w - w - m,
-                                cv2.BORDER_REFLECT101)
-    spectrum = fft.rfft2(padded, workers=_WORKERS)
-    spectrum *= np.exp(-2j * np.pi * fft.fftfreq(big_h) * dy_px).astype(np.complex64)[:, None]
-    spectrum *= np.exp(-2j * np.pi * fft.rfftfreq(big_w) * dx_px).astype(np.complex64)[None, :]
-    return fft.irfft2(spectrum, s=(big_h, big_w), workers=_WORKERS)[m:m + h, m:m + w]
 
 
 def render_focus_stack(
