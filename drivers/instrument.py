@@ -128,12 +128,13 @@ class Instrument:
 
     # -- ownership -------------------------------------------------------------------------------------------
     @contextmanager
-    def session(self, owner: str, timeout_s: float = 0.0) -> Iterator["Instrument"]:
+    def session(self, owner: str, timeout_s: float = 0.0, *, safe_on_exit: bool = True) -> Iterator["Instrument"]:
         """Hold the hardware for ``owner`` (a job id, ``"cli"``).
 
         Raises :class:`InstrumentBusy` naming the current owner if the lock is not free within ``timeout_s``, and
         :class:`EmergencyStopped` while the emergency stop is latched. On exit, normal or not, the light is
-        switched off and the stage stopped, so a failed job leaves the head safe.
+        switched off and the stage stopped, so a failed job leaves the head safe. ``safe_on_exit=False`` is for
+        short operator actions (set the light, take a live-view frame) whose effect must outlast the session.
         """
         self.check_not_stopped()
         acquired = self._lock.acquire(timeout=timeout_s) if timeout_s > 0 else self._lock.acquire(blocking=False)
@@ -143,7 +144,8 @@ class Instrument:
         try:
             yield self
         finally:
-            self._safe_state()
+            if safe_on_exit:
+                self._safe_state()
             self._owner = None
             self._lock.release()
 
@@ -176,6 +178,11 @@ class Instrument:
     def emergency_stopped(self) -> bool:
         return self._estop.is_set()
 
+    @property
+    def emergency_reason(self) -> str:
+        """Why the emergency stop was pressed; empty while it is not latched."""
+        return self._estop_reason
+
     def _safe_state(self) -> None:
         # Each device separately: a dead camera must not keep the stage moving or the light on.
         for action in (self.stage.stop, self.light.off, self.camera.stop):
@@ -207,7 +214,7 @@ class Instrument:
             name=self.config.name,
             owner=self._owner,
             emergency_stopped=self.emergency_stopped,
-            emergency_reason=self._estop_reason,
+            emergency_reason=self.emergency_reason,
             stage=stage,
             light=light,
             camera=camera,
