@@ -134,6 +134,8 @@ class EmulatorServer:
         self._client: socket.socket | None = None
         self._pending = bytearray()
         self._linkdir: str | None = None
+        #: The current pty's own device path (a new one after each drop); ``None`` for TCP.
+        self.tty_path: str | None = None
         if pty:
             self._linkdir = tempfile.mkdtemp(prefix="omm3d-emu-")
             self.url = os.path.join(self._linkdir, "tty")
@@ -144,13 +146,18 @@ class EmulatorServer:
 
     # -- pty -------------------------------------------------------------------------------------------------
     def _new_pty(self) -> None:
+        """Make a pty and point the link at it; the previous pty, if any, is hung up only afterwards, so that a
+        driver that sees the hang-up and reopens at once finds the new one."""
         master, slave = os.openpty()
         # Raw: no echo and no LF->CRLF translation before the driver opens it (pyserial sets raw mode too).
         tty.setraw(slave)
-        self._master, self._slave = master, slave
+        path = os.ttyname(slave)
         tmp = self.url + ".new"
-        os.symlink(os.ttyname(slave), tmp)
+        os.symlink(path, tmp)
         os.replace(tmp, self.url)
+        self.tty_path = path
+        self._hang_up_pty()
+        self._master, self._slave = master, slave
         self._pending.clear()
 
     def _hang_up_pty(self) -> None:
@@ -158,11 +165,6 @@ class EmulatorServer:
             if fd is not None:
                 os.close(fd)
         self._master = self._slave = None
-
-    @property
-    def tty_path(self) -> str | None:
-        """The current pty's own device path (changes after a drop); ``None`` for TCP."""
-        return None if self._slave is None else os.ttyname(self._slave)
 
     # -- lifecycle -------------------------------------------------------------------------------------------
     def start(self) -> "EmulatorServer":
@@ -206,7 +208,8 @@ class EmulatorServer:
                 ready, _, _ = select.select(readers, [], [], 0.05)
             except (OSError, ValueError):
                 continue  # a descriptor was closed by stop(); the loop condition ends it
-            for source in ready:
+            # Data before connections: a new client replaces the current one, whose last bytes must count first.
+            for source in sorted(ready, key=lambda s: s is self._listener):
                 if source is self._listener:
                     self._accept()
                 else:
@@ -264,7 +267,6 @@ class EmulatorServer:
                 self._client.close()
                 self._client = None
             if self._linkdir is not None:
-                self._hang_up_pty()
                 self._new_pty()
 
 

@@ -15,8 +15,15 @@ import time
 
 import serial
 
+try:
+    from termios import error as _TermiosError
+except ImportError:  # not POSIX
+    _TermiosError = OSError
+
 from drivers.errors import ConnectionLost, DeviceTimeout, NotConnected
 
+# What a vanished port raises: pyserial's own error, the OS's, or (flushing a hung-up tty) termios'.
+_PORT_ERRORS = (serial.SerialException, OSError, _TermiosError)
 # How long one blocking read may wait before the deadline is checked again; short so a deadline is kept closely.
 _POLL_S = 0.02
 
@@ -66,7 +73,7 @@ class SerialLink:
                 )
             except ValueError as exc:
                 raise ValueError(f"{self.device}: port {self.url!r} is not a usable pyserial URL: {exc}") from None
-            except (serial.SerialException, OSError) as exc:
+            except _PORT_ERRORS as exc:
                 raise ConnectionLost(f"cannot open {self.url}: {exc}", device=self.device) from None
             self._rx.clear()
 
@@ -78,7 +85,7 @@ class SerialLink:
             if port is not None:
                 try:
                     port.close()
-                except (serial.SerialException, OSError):
+                except _PORT_ERRORS:
                     pass
 
     def _require(self, command: str) -> serial.SerialBase:
@@ -107,7 +114,7 @@ class SerialLink:
             except serial.SerialTimeoutException:
                 raise DeviceTimeout(f"write not accepted within {self.timeout_s:g} s", device=self.device,
                                     command=command) from None
-            except (serial.SerialException, OSError) as exc:
+            except _PORT_ERRORS as exc:
                 raise self._lost(exc, command) from None
 
     def read_line(self, deadline: float, *, command: str) -> bytes:
@@ -125,7 +132,7 @@ class SerialLink:
                                         command=command)
                 try:
                     chunk = port.read(max(1, port.in_waiting))
-                except (serial.SerialException, OSError) as exc:
+                except _PORT_ERRORS as exc:
                     raise self._lost(exc, command) from None
                 self._rx.extend(chunk)
 
