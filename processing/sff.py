@@ -1,0 +1,527 @@
+"""Shape from focus: a dense height map from a Z-sweep, batch or one slice at a time.
+
+Pipeline (seed 000 Sect. III-D, seed 001 Sect. 2): focus measure of every slice, box aggregation, winner-take-all
+over the slices, sub-step interpolation of the peak, all-in-focus image at the interpolated peak, guided filtering
+of the depth guided by the all-in-focus image and weighted by the confidence, removal of outliers (points that
+stand off the locally continuous surface) and of points whose focus curve has no usable peak.
+
+The accumulator keeps, per pixel, only the running maximum and the focus values and intensities of the slices
+next to it, so memory is a few frames whatever the number of slices, and the batch call is the accumulator fed
+slice by slice: both give bit-identical results.
+
+References
+----------
+.. [1] S. Pertuz, D. Puig, M. A. Garcia, "Analysis of focus measure operators for shape-from-focus",
+       Pattern Recognition 46 (2013) 1415-1432; and the SFF toolbox (``sff.m``, ``gauss3P``), whose three-point
+       Gaussian uses the neighbours at +-2 slices.
+.. [2] S. K. Nayar, Y. Nakagawa, "Shape from focus", IEEE TPAMI 16 (1994) 824-831, Sect. 5 (Gaussian
+       interpolation of the focus curve).
+.. [3] S. Gao, C. F. Cheung et al., "Multi-frame resolution-enhanced autostereoscopic system for on-machine 3D
+       surface metrology" (seed 000), Sect. III-D: WTA, all-in-focus, guided filter, outlier removal.
+.. [4] K. He, J. Sun, X. Tang, "Guided image filtering", IEEE TPAMI 35 (2013) 1397-1409.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from processing._box import box_mean
+from processing.focus import MEASURES, check_image, check_window, focus_measure
+from processing.guided import guided_filter
+
+INTERPOLATIONS = ("gaussian", "quadratic", "none")
+
+# Focus values are floored here before the logarithm of the Gaussian fit: a perfectly flat, noiseless region has
+# a focus of exactly 0, whose log would turn the fit into inf - inf.
+_TINY = np.float32(1e-20)
+
+
+def check_z(z_um: Any, n_slices: int | None = None) -> np.ndarray:
+    """Validate stage heights: 1-D, finite, strictly monotonic (either direction), >= 3 of them.
+
+    Returns them as float64. ``n_slices``, if given, is the number of images they must match.
+    """
+    z = np.asarray(z_um)
+    if z.dtype.kind not in "fiu":
+        raise ValueError(f"z_um must be numeric, got dtype {z.dtype}")
+    z = z.astype(np.float64)
+    if z.ndim != 1:
+        raise ValueError(f"z_um must be 1-D (one height per slice), got shape {z.shape}")
+    if n_slices is not None and z.size != n_slices:
+        raise ValueError(f"z_um has {z.size} heights but the stack has {n_slices} slices (K mismatch)")
+    if z.size < 3:
+        raise ValueError(f"need at least 3 slices to locate a focus peak, got {z.size}")
+    if not np.isfinite(z).all():
+        raise ValueError("z_um contains NaN or infinite heights")
+    dz = np.diff(z)
+    if (dz == 0).any():
+        k = int(np.flatnonzero(dz == 0)[0])
+        raise ValueError(f"z_um has duplicate heights (slices {k} and {k + 1} both at {z[k]} µm)")
+    if not ((dz > 0).all() or (dz < 0).all()):
+        raise ValueError("z_um must be strictly monotonic (all increasing or all decreasing)")
+    return z
+
+
+def check_stack(stack: Any) -> np.ndarray:
+    """Validate a (K, H, W) uint8/uint16/float stack; return it unchanged."""
+    if not isinstance(stack, np.ndarray):
+        raise ValueError(f"stack must be a numpy array, got {type(stack).__name__}")
+    if stack.ndim != 3:
+        raise ValueError(f"stack must be 3-D (K, H, W), got shape {stack.shape}")
+    if stack.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        raise ValueError(f"stack dtype must be uint8, uint16, float32 or float64, got {stack.dtype}")
+    if stack.shape[1] < 3 or stack.shape[2] < 3:
+        raise ValueError(f"stack slices must be at least 3x3 pixels, got shape {stack.shape}")
+    return stack
+
+
+def peak_offset(u_lo, u_hi, e_lo, e_hi):
+    """Vertex of the parabola through (u_lo, e_lo), (0, 0), (u_hi, e_hi), as an offset from the middle point.
+
+    ``u_*`` are the abscissae of the neighbours relative to the peak sample (any spacing, either sign) and ``e_*``
+    their values minus the peak value (<= 0 at a winner-take-all peak). Works element-wise on arrays.
+
+    Returns
+    -------
+    offset, ok
+        The vertex abscissa and a bool mask that is False where the three points are collinear (flat curve),
+        which has no vertex.
+    """
+    num = e_lo * u_hi * u_hi - e_hi * u_lo * u_lo
+    den = 2 * (e_lo * u_hi - e_hi * u_lo)
+    ok = den != 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = num / den
+    off[~ok] = 0
+    return off, ok
+
+
+def locate_peak(index: np.ndarray, best: np.ndarray, around: dict[int, np.ndarray], z: np.ndarray,
+                interpolation: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-step peak position from the winning slice and the focus values next to it.
+
+    Element-wise on arrays of any shape, so the dense tracker (whole frames) and edge from focus (edge points
+    only) share it and agree to the bit.
+
+    Parameters
+    ----------
+    index, best
+        Winning slice index and its focus value.
+    around
+        Focus value at ``index + d`` for ``d`` in ``-step..-1, 1..step`` (``step`` = 1 or 2).
+    z
+        (K,) stage heights of the slices.
+    interpolation
+        ``'gaussian'``, ``'quadratic'`` or ``'none'``.
+
+    Returns
+    -------
+    depth, frac, ok
+        Interpolated height (float32, units of ``z``, NaN where not ok), the signed fractional slice offset of
+        the peak from ``index`` (for the intensity blend), and a mask that is False where the peak is at the
+        first or last slice (the true focus may lie outside the sweep) or the focus curve is flat.
+    """
+    K, s = z.size, max(around)
+    # Per-slice tables, gathered per pixel: positions relative to z[0] keep float32 exact enough for stage
+    # coordinates far from zero.
+    k = np.arange(K)
+    kc = np.clip(k, 1, K - 2)
+    interior_t = (k > 0) & (k < K - 1)
+    # The wider +-step pair where both neighbours exist, else +-1 (Pertuz's toolbox clamps instead, which would
+    # fit on the wrong side of the peak near the sweep ends).
+    wide_t = (k >= s) & (k <= K - 1 - s)
+    d_t = np.where(wide_t, s, 1)
+    zr = z - z[0]
+    z0_t = zr[kc]
+    tables = dict(z0=z0_t, u_lo=zr[np.clip(kc - d_t, 0, K - 1)] - z0_t, u_hi=zr[np.clip(kc + d_t, 0, K - 1)] - z0_t,
+                  step_hi=zr[kc + 1] - z0_t, step_lo=z0_t - zr[kc - 1])
+    idx = index.astype(np.intp)
+    at = {name: np.take(t.astype(np.float32), idx) for name, t in tables.items()}
+    interior = np.take(interior_t, idx)
+    z_ref = np.float32(z[0])
+    if interpolation == "none":
+        return np.where(interior, at["z0"] + z_ref, np.nan).astype(np.float32), np.zeros(idx.shape), interior
+    if s > 1:
+        wide = np.take(wide_t, idx)
+        f_lo = np.where(wide, around[-s], around[-1])
+        f_hi = np.where(wide, around[s], around[1])
+    else:
+        f_lo, f_hi = around[-1], around[1]
+    f0 = best
+    if interpolation == "gaussian":
+        f0 = np.log(np.maximum(f0, _TINY))
+        f_lo = np.log(np.maximum(f_lo, _TINY))
+        f_hi = np.log(np.maximum(f_hi, _TINY))
+    off, ok = peak_offset(at["u_lo"], at["u_hi"], f_lo - f0, f_hi - f0)
+    ok &= interior
+    # Fractional slice offset of the peak, towards the +1 or -1 neighbour, for the intensity blend.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(off * at["step_hi"] >= 0, off / at["step_hi"], off / at["step_lo"])
+    frac = np.clip(np.nan_to_num(frac, copy=False), -1.0, 1.0, out=frac)
+    depth = np.where(ok, at["z0"] + off + z_ref, np.nan).astype(np.float32)
+    return depth, frac, ok
+
+
+class _PeakTracker:
+    """Running winner-take-all of a per-pixel score over slices, keeping what the sub-step fit needs.
+
+    Stores the best score and its slice index, the scores of the slices at +-1 and +-``step`` around it, and
+    optionally the image intensities at the best slice and at +-1 (for the all-in-focus image). Memory: about
+    ``4 + 2 * step`` float32 frames plus 4 frames of the image dtype, independent of the number of slices.
+    Updates are masked ``cv2`` copies: a frame costs a handful of passes over memory.
+    """
+
+    def __init__(self, shape: tuple[int, int], step: int, image_dtype: np.dtype | None, keep_sum: bool) -> None:
+        self.step = step
+        self.best = np.full(shape, -np.inf, np.float32)
+        self.index = np.zeros(shape, np.uint16)
+        self._k_frame = np.zeros(shape, np.uint16)
+        # around[d] holds the score at slice index + d, for d in -step..-1, 1..step
+        self.around = {d: np.zeros(shape, np.float32) for d in range(-step, step + 1) if d}
+        self.history = [np.zeros(shape, np.float32) for _ in range(step)]  # scores of slices k-1 .. k-step
+        keep = image_dtype is not None
+        self.images = {d: np.zeros(shape, image_dtype) for d in (-1, 0, 1)} if keep else None
+        self.prev_image = np.zeros(shape, image_dtype) if keep else None
+        self.total = np.zeros(shape, np.float32) if keep_sum else None
+        self.count = 0
+
+    def add(self, score: np.ndarray, image: np.ndarray | None) -> None:
+        """Fold in the score (float32, owned by the tracker from now on) and image of the next slice."""
+        k = self.count
+        # Slices after the current best: fill the "+d" neighbours of pixels whose best is d slices back.
+        for d in range(1, self.step + 1):
+            if k - d >= 0:
+                behind = cv2.compare(self.index, k - d, cv2.CMP_EQ)
+                cv2.copyTo(score, behind, self.around[d])
+                if d == 1 and self.images is not None:
+                    cv2.copyTo(image, behind, self.images[1])
+        new = cv2.compare(score, self.best, cv2.CMP_GT)
+        cv2.max(self.best, score, dst=self.best)
+        self._k_frame.fill(k)
+        cv2.copyTo(self._k_frame, new, self.index)
+        for d in range(1, self.step + 1):
+            cv2.copyTo(self.history[d - 1], new, self.around[-d])
+        if self.images is not None:
+            cv2.copyTo(image, new, self.images[0])
+            cv2.copyTo(self.prev_image, new, self.images[-1])
+            np.copyto(self.prev_image, image)
+        if self.total is not None:
+            cv2.add(self.total, score, dst=self.total)
+        self.history = [score] + self.history[:-1]
+        self.count += 1
+
+    def locate(self, z: np.ndarray, interpolation: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sub-step peak of every pixel, see :func:`locate_peak`."""
+        return locate_peak(self.index, self.best, self.around, z, interpolation)
+
+    def blend(self, frac: np.ndarray) -> np.ndarray:
+        """Intensity at the fractional slice position ``index + frac`` (linear between neighbouring slices)."""
+        w = np.abs(frac).astype(np.float32)
+        side = np.where(frac >= 0, self.images[1], self.images[-1])
+        edge = (self.index <= 0) | (self.index >= self.count - 1)
+        w[edge] = 0.0  # no neighbour on that side of the sweep
+        return (1.0 - w) * self.images[0] + w * side.astype(np.float32)
+
+
+@dataclass
+class FocusResult:
+    """Result of :func:`shape_from_focus`.
+
+    Attributes
+    ----------
+    depth_um
+        (H, W) float32 height in µm (the stage coordinate at which the point is in focus), NaN where invalid.
+    confidence
+        (H, W) float32 in [0, 1]: ``1 - mean(F) / max(F)`` of the point's focus curve F. Near 1 for a sharp,
+        isolated peak; near 0 for a flat curve (no texture, nothing in focus).
+    all_in_focus
+        (H, W) float32 intensity at the interpolated peak, in the stack's intensity units.
+    index
+        (H, W) uint16 winner-take-all slice index (in the order the slices were given).
+    depth_raw_um
+        (H, W) float32 interpolated height before refinement, NaN where the peak could not be located.
+    outliers
+        (H, W) bool, points removed by the outlier test (valid peak, but off the local surface).
+    options
+        The options used, including defaults, so the result documents itself.
+    """
+
+    depth_um: np.ndarray
+    confidence: np.ndarray
+    all_in_focus: np.ndarray
+    index: np.ndarray
+    depth_raw_um: np.ndarray
+    outliers: np.ndarray
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(H, W) bool, True where ``depth_um`` is a measured value."""
+        return np.isfinite(self.depth_um)
+
+
+_DEFAULTS: dict[str, Any] = dict(
+    measure="tenengrad", window=9, interpolation="gaussian", interp_step=2,
+    confidence_window=15, min_confidence=0.45, refine=True, guided_radius=4, guided_eps=1e-3,
+    outlier_steps=1.0, discontinuity_steps=2.0,
+)
+
+
+def _check_options(options: dict[str, Any]) -> dict[str, Any]:
+    unknown = set(options) - set(_DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown option(s) {sorted(unknown)}; known: {sorted(_DEFAULTS)}")
+    opts = {**_DEFAULTS, **options}
+    if opts["measure"] not in MEASURES:
+        raise ValueError(f"measure must be one of {MEASURES}, got {opts['measure']!r}")
+    check_window(opts["window"])
+    if opts["measure"] in ("glv", "tenv") and opts["window"] < 3:
+        raise ValueError(f"measure {opts['measure']!r} needs window >= 3, got {opts['window']}")
+    if opts["interpolation"] not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {opts['interpolation']!r}")
+    if opts["interp_step"] not in (1, 2):
+        raise ValueError(f"interp_step must be 1 or 2, got {opts['interp_step']!r}")
+    if not 0.0 <= float(opts["min_confidence"]) < 1.0:
+        raise ValueError(f"min_confidence must be in [0, 1), got {opts['min_confidence']!r}")
+    r = opts["guided_radius"]
+    if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 1:
+        raise ValueError(f"guided_radius must be a positive integer, got {r!r}")
+    if not float(opts["guided_eps"]) > 0:
+        raise ValueError(f"guided_eps must be positive, got {opts['guided_eps']!r}")
+    check_window(opts["confidence_window"], "confidence_window")
+    for name in ("outlier_steps", "discontinuity_steps"):
+        if opts[name] is not None and not float(opts[name]) > 0:
+            raise ValueError(f"{name} must be positive or None, got {opts[name]!r}")
+    return opts
+
+
+class FocusAccumulator:
+    """Shape from focus one slice at a time, so processing runs while the stage moves.
+
+    Parameters
+    ----------
+    **options
+        The options of :func:`shape_from_focus`. ``edges=True`` additionally tracks the per-pixel peak of the raw
+        (unaggregated) Sobel focus measure and the running mean image, so that
+        :func:`processing.eff.edge_from_focus` can be called on the accumulator: one Z-sweep, dense and edge
+        results.
+
+    Examples
+    --------
+    >>> acc = FocusAccumulator(window=9)
+    >>> for image, z in zip(stack, z_um):   # doctest: +SKIP
+    ...     acc.add(image, z)
+    >>> result = acc.result()               # doctest: +SKIP
+    """
+
+    def __init__(self, *, edges: bool = False, **options: Any) -> None:
+        self.options = _check_options(options)
+        self.edges = bool(edges)
+        self._z: list[float] = []
+        self._shape: tuple[int, int] | None = None
+        self._dtype: np.dtype | None = None
+        self._dense: _PeakTracker | None = None
+        self._edge: _PeakTracker | None = None
+        self._image_sum: np.ndarray | None = None
+
+    @property
+    def z_um(self) -> np.ndarray:
+        """Heights of the slices added so far."""
+        return np.asarray(self._z, np.float64)
+
+    @property
+    def count(self) -> int:
+        return len(self._z)
+
+    def add(self, image: np.ndarray, z_um: float) -> None:
+        """Add one slice taken at stage height ``z_um``.
+
+        Raises
+        ------
+        ValueError
+            If the image is not 2-D of a supported dtype, its shape or dtype differs from the first slice's, or
+            ``z_um`` is not finite, repeats an earlier height or breaks the monotonic order of the sweep.
+        """
+        check_image(image)
+        self._check_slice(image, z_um)
+        self._fold(image, float(z_um), self._measure(image))
+
+    def _check_slice(self, image: np.ndarray, z_um: float) -> None:
+        z = float(z_um)
+        if not np.isfinite(z):
+            raise ValueError(f"z_um must be finite, got {z_um!r}")
+        if self._shape is not None and (image.shape != self._shape or image.dtype != self._dtype):
+            raise ValueError(f"slice {len(self._z)} is {image.shape} {image.dtype}, the sweep started with "
+                             f"{self._shape} {self._dtype}")
+        if self._z:
+            if z in self._z:
+                raise ValueError(f"z_um {z} µm repeats the height of slice {self._z.index(z)}")
+            if len(self._z) >= 2 and (z - self._z[-1]) * (self._z[1] - self._z[0]) < 0:
+                raise ValueError(f"z_um {z} µm breaks the monotonic order of the sweep (previous {self._z[-1]})")
+
+    def _measure(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Focus of one slice for the dense tracker and, with ``edges``, the raw Sobel energy (thread-safe)."""
+        dense = focus_measure(image, self.options["measure"], self.options["window"])
+        return dense, (focus_measure(image, "tenengrad", 1) if self.edges else None)
+
+    def _fold(self, image: np.ndarray, z: float, scores: tuple[np.ndarray, np.ndarray | None]) -> None:
+        if self._shape is None:
+            self._shape, self._dtype = image.shape, image.dtype
+            self._dense = _PeakTracker(image.shape, self.options["interp_step"], image.dtype, keep_sum=True)
+            if self.edges:
+                self._edge = _PeakTracker(image.shape, 1, None, keep_sum=False)
+                self._image_sum = np.zeros(image.shape, np.float32)
+        self._dense.add(scores[0], image)
+        if self.edges:
+            self._edge.add(scores[1], None)
+            cv2.accumulate(image, self._image_sum)
+        self._z.append(z)
+
+    def _checked_z(self) -> np.ndarray:
+        if self._shape is None:
+            raise ValueError("no slices added yet")
+        return check_z(self._z)
+
+    def result(self) -> FocusResult:
+        """Finish the sweep: interpolate, build the all-in-focus image, refine. The accumulator stays usable."""
+        z = self._checked_z()
+        opts = self.options
+        tr = self._dense
+        depth_raw, frac, ok = tr.locate(z, opts["interpolation"])
+        aif = tr.blend(frac)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            peakness = np.where(tr.best > 0, 1.0 - (tr.total / np.float32(tr.count)) / tr.best, 0.0)
+        # Averaged over a neighbourhood: on a textureless patch the per-pixel ratio fluctuates with the noise and
+        # a few pixels always look peaked; the average stays low, while on texture it stays high.
+        conf = np.clip(box_mean(peakness.astype(np.float32), opts["confidence_window"]), 0.0, 1.0)
+        valid = ok & (conf >= opts["min_confidence"])
+        outliers = np.zeros(valid.shape, bool)
+        if opts["refine"] and valid.any():
+            fallback = z[tr.index.astype(np.intp)].astype(np.float32)
+            depth, outliers = _refine(np.where(ok, depth_raw, fallback), conf, valid, aif, self._dtype,
+                                      float(np.median(np.abs(np.diff(z)))), opts)
+        else:
+            depth = np.where(valid, depth_raw, np.nan).astype(np.float32)
+        return FocusResult(depth_um=depth, confidence=conf, all_in_focus=aif.astype(np.float32),
+                           index=tr.index.copy(), depth_raw_um=depth_raw, outliers=outliers, options=dict(opts))
+
+
+def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarray, dtype: np.dtype, dz_um: float,
+            opts: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Outlier and discontinuity removal, then the confidence-weighted guided filter ([3]_ Sect. III-D).
+
+    1. Outliers: points more than ``outlier_steps`` Z steps from the 5x5 median of the depth map around them,
+       i.e. isolated convex or concave points that break the continuous-surface assumption. Invalid points
+       enter the median with a guided-filter fill from their valid neighbours, so holes do not breed outliers.
+    2. Discontinuities: where the median-filtered depth jumps by more than ``discontinuity_steps`` Z steps within
+       3x3 pixels, the aggregation window saw two heights and its winner may belong to either; points within half
+       a window of such a jump are dropped.
+    3. The guided filter ([4]_), guided by the all-in-focus image and weighted by the confidence, smooths the
+       remaining points; dropped points weigh nothing, so they neither pull their neighbours nor cross a step.
+
+    Returns the refined depth (NaN where invalid) and the outlier mask.
+    """
+    guide = _normalised_guide(aif, dtype)
+    r, eps = opts["guided_radius"], opts["guided_eps"]
+    fill = guided_filter(guide, raw, r, eps, conf * valid)
+    filled = np.where(valid | ~np.isfinite(fill), raw, fill)
+    med = cv2.medianBlur(filled, 5)
+    outliers = np.zeros(valid.shape, bool)
+    if opts["outlier_steps"] is not None:
+        outliers = valid & ~(np.abs(raw - med) <= opts["outlier_steps"] * dz_um)
+    keep = valid & ~outliers
+    if opts["discontinuity_steps"] is not None:
+        square3 = np.ones((3, 3), np.uint8)
+        jump = (cv2.dilate(med, square3) - cv2.erode(med, square3)) > opts["discontinuity_steps"] * dz_um
+        half = opts["window"] // 2
+        if half:
+            jump = cv2.dilate(jump.view(np.uint8), np.ones((2 * half + 1,) * 2, np.uint8)).view(bool)
+        keep &= ~jump
+    smooth = guided_filter(guide, raw, r, eps, conf * keep)
+    return np.where(keep, smooth, np.nan).astype(np.float32), outliers
+
+
+def _normalised_guide(aif: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """All-in-focus image in [0, 1] so that ``guided_eps`` means the same for every bit depth."""
+    if dtype == np.uint8:
+        return aif * np.float32(1.0 / 255.0)
+    if dtype == np.uint16:
+        return aif * np.float32(1.0 / 65535.0)
+    lo, hi = float(np.min(aif)), float(np.max(aif))
+    return (aif - lo) / np.float32(hi - lo) if hi > lo else np.zeros_like(aif)
+
+
+def shape_from_focus(stack: np.ndarray, z_um: Any, **options: Any) -> FocusResult:
+    """Dense height map from a focus stack.
+
+    Parameters
+    ----------
+    stack : (K, H, W) ndarray of uint8, uint16, float32 or float64
+        Images taken at the stage heights ``z_um``.
+    z_um : (K,) array_like of float
+        Stage heights in µm, strictly monotonic (increasing or decreasing), not necessarily uniform.
+    measure : {'tenengrad', 'mlap', 'sml', 'glv', 'tenv'}, default 'tenengrad'
+        Focus measure, see :func:`processing.focus.focus_measure`.
+    window : int, default 9
+        Odd side of the box aggregation window in pixels.
+    interpolation : {'gaussian', 'quadratic', 'none'}, default 'gaussian'
+        Sub-step peak model: a parabola through the log (Gaussian, [2]_) or the value (quadratic) of the focus
+        at the winning slice and two neighbours; 'none' keeps the winning slice's height.
+    interp_step : {1, 2}, default 2
+        Neighbours at +-1 or +-2 slices for the three-point fit (2 as in Pertuz's toolbox [1]_; falls back to
+        +-1 next to the ends of the sweep).
+    refine : bool, default True
+        Guided filter and outlier removal. With ``refine=False`` the result is the plain textbook pipeline.
+    min_confidence : float in [0, 1), default 0.5
+        Points whose confidence (see :class:`FocusResult`) is below are invalid (NaN).
+    guided_radius : int, default 4
+        Guided filter window radius in pixels [4]_.
+    guided_eps : float, default 1e-3
+        Guided filter regularisation, in squared intensity of the all-in-focus image scaled to [0, 1].
+    outlier_steps : float or None, default 1.0
+        Points further than this many (median) Z steps from the filtered surface are removed; None keeps them.
+
+    Returns
+    -------
+    FocusResult
+        ``depth_um`` (NaN where invalid), ``confidence``, ``all_in_focus``, ``index``, ``depth_raw_um``,
+        ``outliers`` and ``options``.
+
+    Raises
+    ------
+    ValueError
+        For a stack that is not (K, H, W) of a supported dtype, a ``z_um`` whose length differs from K, fewer than
+        three slices, NaN or infinite heights, heights that repeat or are not monotonic, or an unknown or
+        out-of-range option. The message names the problem.
+
+    Notes
+    -----
+    Points whose focus peaks at the first or last slice are invalid: the surface may lie outside the sweep.
+    """
+    check_stack(stack)
+    z = check_z(z_um, stack.shape[0])
+    if stack.dtype.kind == "f" and not np.isfinite(stack).all():
+        raise ValueError("stack contains NaN or infinite values")
+    acc = FocusAccumulator(**options)
+    feed(acc, stack, z)
+    return acc.result()
+
+
+def feed(acc: FocusAccumulator, stack: np.ndarray, z: np.ndarray) -> None:
+    """Add a validated stack to ``acc``, measuring slice k+1 on a second core while slice k is folded in.
+
+    cv2 releases the GIL, so the two halves of the per-slice work run in parallel; the order of the folds, and
+    so the result, is the same as adding the slices one by one.
+    """
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(acc._measure, stack[0])
+        for k in range(stack.shape[0]):
+            scores = pending.result()
+            if k + 1 < stack.shape[0]:
+                pending = pool.submit(acc._measure, stack[k + 1])
+            acc._fold(stack[k], float(z[k]), scores)
