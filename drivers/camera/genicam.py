@@ -335,10 +335,14 @@ class GenicamCamera(Camera):
         if self._ia is None:
             raise NotConnected("camera is not open; call open()", device=_DEVICE, command=what)
         if self._lost or not self._ia.is_valid():
-            self._lost = True
-            raise ConnectionLost(f"device {self._name()} is gone; call open() to reconnect", device=_DEVICE,
-                                 command=what)
+            raise self._lost_error(what)
         return self._ia
+
+    def _lost_error(self, what: str, progress: str = "", cause: object = None) -> ConnectionLost:
+        self._lost = True
+        because = f" ({cause})" if cause else ""
+        return ConnectionLost(f"device {self._name()} is gone{progress}; call open() to reconnect{because}",
+                              device=_DEVICE, command=what)
 
     def _name(self) -> str:
         return _describe(self._dev) if self._dev else repr(self.device)
@@ -359,9 +363,7 @@ class GenicamCamera(Camera):
     def _fault(self, what: str, exc: Exception, progress: str = "") -> DeviceError:
         """The typed error for a GenICam exception: ConnectionLost if the device is gone, else DeviceError."""
         if self._device_gone():
-            self._lost = True
-            return ConnectionLost(f"device {self._name()} is gone{progress}; call open() to reconnect "
-                                  f"({exc})", device=_DEVICE, command=what)
+            return self._lost_error(what, progress, exc)
         return DeviceError(f"{what} failed{progress}: {exc}", device=_DEVICE, command=what)
 
     # -- nodes -----------------------------------------------------------------------------------------------
@@ -548,13 +550,13 @@ class GenicamCamera(Camera):
         writes = self._plan(**changes)
         restart = self._ia.is_acquiring() and any(changes.get(k) is not None for k in _NEEDS_RESTART)
         if restart:
-            self._stop_acquisition()
+            self._acquire(False)
         try:
             for name, value in writes:
                 self._write(name, value)
         finally:
             if restart:
-                self._start_acquisition()
+                self._acquire(True)
 
     def _plan(self, *, exposure_us=None, gain_db=None, pixel_format=None, roi=None, trigger=None):
         """The node writes, in order, that apply the changes; raises before any write if one is not possible."""
@@ -621,22 +623,16 @@ class GenicamCamera(Camera):
         return selector + [("TriggerMode", "Off")]
 
     # -- acquisition -----------------------------------------------------------------------------------------
-    def _start_acquisition(self) -> None:
+    def _acquire(self, run: bool) -> None:
         try:
-            self._ia.start()
+            self._ia.start() if run else self._ia.stop()
         except _GENICAM_ERRORS as exc:
-            raise self._fault("AcquisitionStart", exc) from exc
-
-    def _stop_acquisition(self) -> None:
-        try:
-            self._ia.stop()
-        except _GENICAM_ERRORS as exc:
-            raise self._fault("AcquisitionStop", exc) from exc
+            raise self._fault("AcquisitionStart" if run else "AcquisitionStop", exc) from exc
 
     def start(self) -> None:
         with self._lock:
             if not self._require("start").is_acquiring():
-                self._start_acquisition()
+                self._acquire(True)
 
     def stop(self) -> None:
         self._abort.set()
@@ -647,7 +643,7 @@ class GenicamCamera(Camera):
         try:
             ia = self._ia
             if ia is not None and not self._lost and ia.is_valid() and ia.is_acquiring():
-                self._stop_acquisition()
+                self._acquire(False)
         finally:
             self._abort.clear()
             self._lock.release()
@@ -672,7 +668,7 @@ class GenicamCamera(Camera):
         with self._lock:
             ia = self._require("grab")
             if not ia.is_acquiring():
-                self._start_acquisition()
+                self._acquire(True)
             # Read once: nothing can change them while this grab holds the camera.
             exposure_us = float(self._read_or("ExposureTime", math.nan))
             gain_db = float(self._read_or("Gain", math.nan))
@@ -704,15 +700,11 @@ class GenicamCamera(Camera):
             if self._abort.is_set():
                 raise DeviceError(f"grab aborted by stop(){progress}", device=_DEVICE, command="grab")
             if not ia.is_valid():
-                self._lost = True
-                raise ConnectionLost(f"device {self._name()} is gone{progress}; call open() to reconnect",
-                                     device=_DEVICE, command="grab")
+                raise self._lost_error("grab", progress)
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 if self._device_gone():
-                    self._lost = True
-                    raise ConnectionLost(f"device {self._name()} is gone{progress}; call open() to reconnect",
-                                         device=_DEVICE, command="grab")
+                    raise self._lost_error("grab", progress)
                 raise DeviceTimeout(f"{i} of {n} frames arrived; frame {i + 1} did not come within {timeout_s} s",
                                     device=_DEVICE, command="grab")
             try:
