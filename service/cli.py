@@ -84,13 +84,21 @@ def _instrument(args: argparse.Namespace) -> Instrument:
 
 
 def _with_device(args: argparse.Namespace, name: str, action: Callable[[Instrument], None]) -> int:
+    """Open just the device a command needs, so a dead camera does not block homing the stage.
+
+    A simulated camera renders what the stage and light do, so it needs them open too.
+    """
     instrument = _instrument(args)
-    device = getattr(instrument, name)
-    device.open()
+    names = ["stage", "light", "camera"] if name == "camera" and instrument.simulator is not None else [name]
+    opened = []
     try:
+        for device_name in names:
+            getattr(instrument, device_name).open()
+            opened.append(getattr(instrument, device_name))
         action(instrument)
     finally:
-        device.close()
+        for device in reversed(opened):
+            device.close()
     return 0
 
 

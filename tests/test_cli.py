@@ -1,0 +1,122 @@
+"""The commissioning CLI, run as an installer would: `omm3d devices ...` against emulators on real ptys."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import tifffile
+
+OMM3D = [sys.executable, "-m", "service.cli"]
+
+
+def omm3d(*args, timeout=60):
+    return subprocess.run([*OMM3D, *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def emulators(tmp_path):
+    """Stage and light emulators, each its own process on its own pty, as `omm3d emulate` serves them."""
+    processes, ports = [], {}
+    for kind in ("stage", "light"):
+        process = subprocess.Popen([*OMM3D, "emulate", kind, "--pty"], stdout=subprocess.PIPE, text=True)
+        processes.append(process)
+        line = process.stdout.readline()
+        assert line.startswith(f"{kind} emulator: "), line
+        ports[kind] = line.split(": ", 1)[1].strip()
+    config = tmp_path / "head.toml"
+    config.write_text(textwrap.dedent(f"""
+        [stage]
+        backend = "gcs"
+        port = "{ports['stage']}"
+        timeout_s = 0.5
+        [light]
+        backend = "pe"
+        port = "{ports['light']}"
+        timeout_s = 0.5
+    """), encoding="utf-8")
+    yield config
+    for process in processes:
+        process.terminate()
+        process.wait(timeout=10)
+
+
+def test_stage_home_move_position_over_a_pty(emulators):
+    config = str(emulators)
+    moved = omm3d("devices", "--config", config, "stage", "move", "100")
+    assert moved.returncode == 1
+    assert moved.stderr.strip() == "omm3d: stage: not referenced: run `omm3d devices stage home` first"
+
+    homed = omm3d("devices", "--config", config, "stage", "home")
+    assert homed.returncode == 0, homed.stderr
+    assert homed.stdout.startswith("referenced; z_um=")
+    assert float(homed.stdout.strip().removeprefix("referenced; z_um=")) == pytest.approx(0.0, abs=0.2)
+
+    moved = omm3d("devices", "--config", config, "stage", "move", "250.5")
+    assert moved.returncode == 0, moved.stderr
+    position = omm3d("devices", "--config", config, "stage", "position")
+    z_um = float(position.stdout.strip().removeprefix("z_um="))
+    assert z_um == pytest.approx(250.5, abs=0.2)  # servo jitter is 20 nm RMS
+
+
+def test_light_channel_and_off_over_a_pty(emulators):
+    config = str(emulators)
+    lit = omm3d("devices", "--config", config, "light", "A", "40")
+    assert lit.returncode == 0, lit.stderr
+    assert json.loads(lit.stdout)["A"] == {"on": True, "intensity_pct": 40.0}
+    both = json.loads(omm3d("devices", "--config", config, "light", "B", "15").stdout)
+    assert both["A"]["on"] and both["B"] == {"on": True, "intensity_pct": 15.0}
+    dark = json.loads(omm3d("devices", "--config", config, "light", "off").stdout)
+    assert not any(channel["on"] for channel in dark.values())
+
+    bad = omm3d("devices", "--config", config, "light", "A", "140")
+    assert bad.returncode == 1
+    assert "140" in bad.stderr and "0..100" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_status_reports_every_device(emulators):
+    status = omm3d("devices", "--config", str(emulators), "status")
+    assert status.returncode == 0, status.stderr
+    report = json.loads(status.stdout)
+    assert "EMU" in report["identity"]["light"]
+    assert all(health["ok"] for health in report["health"].values())
+    assert report["stage"]["travel_um"][1] > report["stage"]["travel_um"][0]
+
+
+def test_a_device_that_does_not_answer_is_one_line_and_nonzero(tmp_path):
+    # A pty with nobody behind it: writes go nowhere and no answer comes, like a powered-off controller.
+    master, slave = os.openpty()
+    try:
+        config = tmp_path / "dead.toml"
+        config.write_text(f'[stage]\nbackend = "gcs"\nport = "{os.ttyname(slave)}"\ntimeout_s = 0.3\n')
+        result = omm3d("devices", "--config", str(config), "stage", "position")
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("omm3d: stage:") and "no answer" in lines[0].lower()
+
+
+def test_bad_configuration_is_one_line(tmp_path):
+    config = tmp_path / "typo.toml"
+    config.write_text('[stage]\nbaudrat = 9600\n')
+    result = omm3d("devices", "--config", str(config), "status")
+    assert result.returncode == 1
+    assert result.stderr.strip() == f"omm3d: {config}: stage.baudrat: Extra inputs are not permitted"
+
+
+def test_grab_writes_tiff_frames_and_metadata(tmp_path):
+    out = tmp_path / "frames"
+    result = omm3d("devices", "grab", "3", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    meta = json.loads((out / "frames.json").read_text())
+    assert [frame["file"] for frame in meta["frames"]] == [f"frame_{i:04d}.tiff" for i in range(3)]
+    ids = [frame["frame_id"] for frame in meta["frames"]]
+    assert ids == sorted(ids) and len(set(ids)) == 3
+    image = tifffile.imread(out / "frame_0000.tiff")
+    assert image.dtype.name == "uint8" and image.shape == (meta["frames"][0]["height"], meta["frames"][0]["width"])
+    assert meta["frames"][0]["exposure_us"] > 0
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp files left behind
