@@ -117,6 +117,19 @@ def test_open_puts_the_camera_in_mono8_free_running(camera):
     assert math.isnan(settings.exposure_us) and math.isnan(settings.gain_db)
 
 
+def test_open_leaves_a_colour_format_for_mono8_and_a_colour_buffer_is_refused(camera):
+    assert camera.set_feature("PixelFormat", "RGBa8") == "RGBa8"
+    assert camera.settings().pixel_format == "RGBa8"
+    with pytest.raises(ProtocolError, match="buffer has pixel format 'RGBa8'"):
+        camera.grab(1)
+    camera.configure(pixel_format="Mono8")
+    assert camera.grab(1)[0].image.dtype == np.uint8  # the refused buffer went back to the queue
+    camera.set_feature("PixelFormat", "RGBa8")
+    camera.close()
+    camera.open()
+    assert camera.settings().pixel_format == "Mono8"
+
+
 def test_roi_gives_frames_of_that_shape(camera):
     applied = camera.configure(roi=Roi(0, 0, 320, 240), pixel_format="Mono8")
     assert applied.roi == Roi(0, 0, 320, 240)

@@ -564,7 +564,7 @@ class GenicamCamera(Camera):
         for field, value, name in (("exposure_us", exposure_us, "ExposureTime"), ("gain_db", gain_db, "Gain")):
             if value is not None:
                 node = self._need(name, write=True)
-                writes.append((name, self._check_value(field, node, _check_number(field, value))))
+                writes.append((name, self._check_value(field, node, value)))
         if pixel_format is not None:
             offered = self._info.pixel_formats
             if pixel_format not in offered:
