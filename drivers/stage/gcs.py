@@ -42,7 +42,7 @@ class GcsStage(Stage):
         Given limits replace the controller's; a target beyond the controller's own range is then refused by the
         controller (error 7).
     poll_s
-        Interval of the ``ONT?`` / ``FRF?`` polling while waiting.
+        Interval of the ``ONT?`` / ``#7`` polling while waiting.
     """
 
     def __init__(self, port: str, *, baudrate: int = 115200, timeout_s: float = 1.0, min_um: float | None = None,
@@ -61,14 +61,12 @@ class GcsStage(Stage):
             return
         self._link.open()
         try:
-            low, high = self._config_limits
-            if low is None:
-                low = self._read_mm("TMN?") * 1000.0
-            if high is None:
-                high = self._read_mm("TMX?") * 1000.0
+            # Read even when both limits are configured: it proves the controller answers.
+            controller = (self._read_mm("TMN?") * 1000.0, self._read_mm("TMX?") * 1000.0)
         except BaseException:
             self._link.close()
             raise
+        low, high = (mine if mine is not None else theirs for mine, theirs in zip(self._config_limits, controller))
         if low >= high:
             self._link.close()
             raise ValueError(f"stage: travel limits {low} .. {high} µm are empty (check min_um / max_um)")
@@ -104,15 +102,17 @@ class GcsStage(Stage):
 
     def command(self, command: str) -> None:
         """Send one GCS command that has no answer, then ``ERR?``; raise :class:`ControllerError` if it failed."""
-        with self._link.lock:
-            self._link.send(command.encode("ascii") + b"\n", command=command)
-            code = self._read_error(command)
+        code = self._checked(command.encode("ascii") + b"\n", command)
         self._raise_for(code, command)
 
-    def _read_error(self, command: str) -> int:
-        # Errors of the ERR? exchange name the command it checks: that is what the caller asked for.
-        self._link.send(b"ERR?\n", command=command)
-        lines = self._read_answer(command)
+    def _checked(self, payload: bytes, command: str) -> int:
+        """Send ``payload`` and ``ERR?`` in one write; return the error code. Errors name ``command``.
+
+        One write, not two: over TCP a second small segment would wait for the first one's delayed ACK (~40 ms).
+        """
+        with self._link.lock:
+            self._link.send(payload + b"ERR?\n", command=command)
+            lines = self._read_answer(command)
         if len(lines) != 1 or not lines[0].isdigit():
             raise ProtocolError(f"ERR? answered {lines!r}, expected an error code", device=DEVICE, command=command)
         return int(lines[0])
@@ -230,9 +230,7 @@ class GcsStage(Stage):
 
     def stop(self) -> None:
         """``#24`` (stop all), then ``ERR?``: error 10 is the controller confirming the stop and is swallowed."""
-        with self._link.lock:
-            self._link.send(_STOP_ALL, command="#24")
-            code = self._read_error("#24")
+        code = self._checked(_STOP_ALL, "#24")
         if code != STOPPED:
             self._raise_for(code, "#24")
 
