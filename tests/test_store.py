@@ -8,7 +8,7 @@ import sqlite3
 import pytest
 
 from service.auth import AuthError, authenticate, create_key, issue_key, list_keys, require_role, revoke_key
-from service.files import DataDir, atomic_open, safe_name
+from service.files import DataDir, atomic_path, safe_name
 from service.store import IdempotencyConflict, Store
 
 
@@ -109,15 +109,16 @@ def test_keys_hashed_roles_and_revocation(tmp_path):
     store.close()
 
 
-def test_atomic_open_leaves_nothing_under_the_final_name_on_failure(tmp_path):
+def test_atomic_path_leaves_nothing_under_the_final_name_on_failure(tmp_path):
     target = tmp_path / "depth.tiff"
     with pytest.raises(RuntimeError):
-        with atomic_open(target) as handle:
-            handle.write(b"half a file")
+        with atomic_path(target) as tmp:
+            assert tmp.suffix == ".tiff" and tmp.parent == tmp_path
+            tmp.write_bytes(b"half a file")
             raise RuntimeError("crash while writing")
     assert not target.exists() and os.listdir(tmp_path) == []
-    with atomic_open(target) as handle:
-        handle.write(b"complete")
+    with atomic_path(target) as tmp:
+        tmp.write_bytes(b"complete")
     assert target.read_bytes() == b"complete" and os.listdir(tmp_path) == ["depth.tiff"]
 
 

@@ -1,0 +1,68 @@
+"""The FastAPI application: one router per resource under ``/api/v1``, on one instrument and one data directory."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import AsyncIterator
+
+from fastapi import FastAPI
+
+from drivers.instrument import Instrument
+from service import errors
+from service.deps import Service
+from service.events import EventBus
+from service.files import DataDir
+from service.limits import BodyLimit
+from service.queue import JobQueue
+from service.routers import health, jobs, keys, uploads
+from service.routers import instrument as instrument_routes
+from service.store import Store
+from service.versions import software_version
+
+API_PREFIX = "/api/v1"
+DEFAULT_MAX_UPLOAD_BYTES = 1 << 30
+
+DESCRIPTION = """
+Acquisition and measurement service of an omm3d optical 3D measuring head.
+
+* **Units** are in the field names: heights and positions in micrometres (`z_um`), times in seconds (`settle_s`)
+  or microseconds (`exposure_us`), gain in dB, light intensity in percent.
+* **Authentication**: every endpoint except `GET /api/v1/health` needs an API key, sent as
+  `Authorization: Bearer KEY` or `X-API-Key: KEY`. Roles: *viewer* reads, *operator* also submits and cancels jobs
+  and drives the hardware, *admin* also manages keys and reads the configuration.
+* **Errors** are JSON `{"detail": "...", "errors": [{"field": ..., "message": ...}]}`; validation errors (422)
+  name the field as the client wrote it, e.g. `z_um.step`.
+* **Jobs** run one at a time on the hardware; follow one with Server-Sent Events at `/api/v1/jobs/{id}/events`.
+"""
+
+
+def create_app(instrument: Instrument, data_dir: str | Path, *,
+               max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES) -> FastAPI:
+    """The application for ``instrument`` (opened on start-up, closed on shutdown) and ``data_dir``."""
+    store = Store(data_dir)
+    data = DataDir(data_dir)
+    bus = EventBus()
+    job_queue = JobQueue(store, data, instrument, bus)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        instrument.open()
+        job_queue.start()
+        try:
+            yield
+        finally:
+            job_queue.stop()
+            instrument.close()
+            store.close()
+
+    app = FastAPI(title="omm3d measurement service", version=software_version(), description=DESCRIPTION,
+                  lifespan=lifespan, openapi_url=f"{API_PREFIX}/openapi.json", docs_url="/docs", redoc_url=None)
+    app.state.service = Service(store=store, data=data, instrument=instrument, bus=bus, queue=job_queue,
+                                max_upload_bytes=max_upload_bytes)
+    errors.install(app)
+    for module in (health, jobs, uploads, instrument_routes, keys):
+        app.include_router(module.router, prefix=API_PREFIX)
+    app.include_router(instrument_routes.config_router, prefix=API_PREFIX)
+    app.add_middleware(BodyLimit, prefix=f"{API_PREFIX}/uploads", max_bytes=max_upload_bytes)
+    return app

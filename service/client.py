@@ -1,0 +1,202 @@
+"""A small Python client of the omm3d HTTP API (used by the CLI, the tests, and integrators' scripts).
+
+>>> from service.client import Client
+>>> with Client("http://127.0.0.1:8000", key="omm3d_...") as omm:               # doctest: +SKIP
+...     job = omm.submit({"kind": "zsweep", "z_um": {"start": 0, "stop": 200, "step": 6}, "outputs": ["sff"]})
+...     job = omm.wait(job.id, on_event=lambda e: print(e.progress.fraction))
+...     omm.download(job.id, "depth.tiff", "out/depth.tiff")
+
+Submissions carry an ``Idempotency-Key`` (a fresh UUID unless given), and a submission whose answer is lost to a
+network error is retried with the same key, so it never starts a second measurement.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import uuid
+from pathlib import Path
+from typing import Callable, Iterator
+
+import httpx
+from pydantic import BaseModel, TypeAdapter
+
+from api_schemas import ApiKey, InstrumentStatus, Job, JobEvent, JobPage, JobSpec, NewApiKey, ResultList, Upload
+
+_SPEC = TypeAdapter(JobSpec)
+
+
+class ApiError(Exception):
+    """The service answered with an error status; ``detail`` is its one-line reason, ``errors`` the fields."""
+
+    def __init__(self, status: int, detail: str, errors: list[dict] | None = None) -> None:
+        self.status = status
+        self.detail = detail
+        self.errors = errors or []
+        super().__init__(f"HTTP {status}: {detail}")
+
+
+class Client:
+    """Client of one omm3d service.
+
+    Parameters
+    ----------
+    base_url
+        ``http://host:port`` of the service.
+    key
+        An API key (sent as ``Authorization: Bearer``).
+    timeout_s
+        Timeout of each request (an SSE stream waits at most this long between two events; the service sends a
+        keep-alive every 15 s).
+    retries
+        How often a submission is retried after a network error.
+    """
+
+    def __init__(self, base_url: str, key: str, *, timeout_s: float = 30.0, retries: int = 3) -> None:
+        self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s,
+                                  headers={"Authorization": f"Bearer {key}"})
+        self.retries = retries
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- plumbing --------------------------------------------------------------------------------------------
+    def request(self, method: str, path: str, **kwargs) -> httpx.Response:
+        response = self._http.request(method, f"/api/v1{path}", **kwargs)
+        _raise_for(response)
+        return response
+
+    def _model(self, model: type[BaseModel], method: str, path: str, **kwargs):
+        return model.model_validate(self.request(method, path, **kwargs).json())
+
+    # -- jobs ------------------------------------------------------------------------------------------------
+    def submit(self, spec: dict | BaseModel, *, idempotency_key: str | None = None) -> Job:
+        """Submit a job (validated here first, so a bad spec fails before it reaches the service)."""
+        model = _SPEC.validate_python(spec.model_dump() if isinstance(spec, BaseModel) else spec)
+        key = idempotency_key or str(uuid.uuid4())
+        body = model.model_dump(mode="json", exclude_unset=True)
+        for attempt in range(self.retries):
+            try:
+                return self._model(Job, "POST", "/jobs", json=body, headers={"Idempotency-Key": key})
+            except httpx.TransportError:
+                time.sleep(0.5 * (attempt + 1))
+        return self._model(Job, "POST", "/jobs", json=body, headers={"Idempotency-Key": key})
+
+    def job(self, job_id: str) -> Job:
+        return self._model(Job, "GET", f"/jobs/{job_id}")
+
+    def jobs(self, *, state: list[str] | None = None, kind: str | None = None, limit: int = 50,
+             offset: int = 0) -> JobPage:
+        params: dict = {"limit": limit, "offset": offset, "state": state or []}
+        if kind:
+            params["kind"] = kind
+        return self._model(JobPage, "GET", "/jobs", params=params)
+
+    def cancel(self, job_id: str) -> Job:
+        return self._model(Job, "POST", f"/jobs/{job_id}/cancel")
+
+    def events(self, job_id: str) -> Iterator[JobEvent]:
+        """The job's Server-Sent Events, from its current state until it finishes."""
+        with self._http.stream("GET", f"/api/v1/jobs/{job_id}/events") as response:
+            if response.status_code >= 400:
+                response.read()
+                _raise_for(response)
+            data: list[str] = []
+            for line in response.iter_lines():
+                if line.startswith("data:"):
+                    data.append(line[5:].strip())
+                elif not line and data:
+                    yield JobEvent.model_validate_json("\n".join(data))
+                    data = []
+
+    def wait(self, job_id: str, *, on_event: Callable[[JobEvent], None] | None = None) -> Job:
+        """Follow the job's events until it finishes; returns the finished job."""
+        for event in self.events(job_id):
+            if on_event is not None:
+                on_event(event)
+        return self.job(job_id)
+
+    def results(self, job_id: str) -> ResultList:
+        return self._model(ResultList, "GET", f"/jobs/{job_id}/results")
+
+    def download(self, job_id: str, name: str, dest: str | Path) -> Path:
+        """Download one result to ``dest`` and check it against the listed SHA-256."""
+        listed = {r.name: r for r in self.results(job_id).items}
+        if name not in listed:
+            raise ApiError(404, f"job {job_id} has no result {name!r}")
+        dest = Path(dest)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        digest = hashlib.sha256()
+        tmp = dest.with_name(f".{dest.name}.part")
+        with self._http.stream("GET", f"/api/v1/jobs/{job_id}/results/{name}") as response:
+            if response.status_code >= 400:
+                response.read()
+                _raise_for(response)
+            with tmp.open("wb") as out:
+                for chunk in response.iter_bytes():
+                    digest.update(chunk)
+                    out.write(chunk)
+        if digest.hexdigest() != listed[name].sha256:
+            tmp.unlink()
+            raise ApiError(502, f"{name}: downloaded file does not match its SHA-256")
+        tmp.replace(dest)
+        return dest
+
+    def download_all(self, job_id: str, out_dir: str | Path) -> list[Path]:
+        return [self.download(job_id, r.name, Path(out_dir) / r.name) for r in self.results(job_id).items]
+
+    # -- uploads ---------------------------------------------------------------------------------------------
+    def upload(self, path: str | Path) -> Upload:
+        path = Path(path)
+        with path.open("rb") as handle:
+            return self._model(Upload, "POST", "/uploads", files={"file": (path.name, handle)})
+
+    # -- instrument ------------------------------------------------------------------------------------------
+    def instrument(self) -> InstrumentStatus:
+        return self._model(InstrumentStatus, "GET", "/instrument")
+
+    def move_stage(self, z_um: float) -> InstrumentStatus:
+        return self._model(InstrumentStatus, "POST", "/instrument/stage/move", json={"z_um": z_um})
+
+    def home_stage(self) -> InstrumentStatus:
+        return self._model(InstrumentStatus, "POST", "/instrument/stage/home")
+
+    def set_light(self, channels: dict[str, float]) -> InstrumentStatus:
+        return self._model(InstrumentStatus, "POST", "/instrument/light", json={"channels": channels})
+
+    def snapshot(self, **settings: float) -> bytes:
+        return self.request("GET", "/instrument/camera/snapshot", params=settings).content
+
+    def emergency_stop(self, reason: str = "emergency stop from the client") -> InstrumentStatus:
+        return self._model(InstrumentStatus, "POST", "/instrument/stop", json={"reason": reason})
+
+    def reset(self) -> InstrumentStatus:
+        return self._model(InstrumentStatus, "POST", "/instrument/reset")
+
+    # -- keys ------------------------------------------------------------------------------------------------
+    def create_key(self, role: str, label: str = "") -> NewApiKey:
+        return self._model(NewApiKey, "POST", "/keys", json={"role": role, "label": label})
+
+    def keys(self) -> list[ApiKey]:
+        return [ApiKey.model_validate(k) for k in self.request("GET", "/keys").json()]
+
+    def revoke_key(self, key_id: str) -> None:
+        self.request("DELETE", f"/keys/{key_id}")
+
+
+def _raise_for(response: httpx.Response) -> None:
+    if response.status_code < 400:
+        return
+    try:
+        body = response.json()
+        detail, errors = str(body.get("detail", response.reason_phrase)), body.get("errors", [])
+    except (json.JSONDecodeError, AttributeError):
+        detail, errors = response.text or response.reason_phrase, []
+    raise ApiError(response.status_code, detail, errors)

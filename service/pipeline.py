@@ -1,0 +1,164 @@
+"""From slices to result files: the processing of one job, fed one slice at a time.
+
+:class:`Pipeline` wraps :class:`processing.sff.FocusAccumulator` (which also serves edge from focus), so a Z-sweep
+is processed while the stage moves and only the last steps (interpolation, refinement, export) remain after the
+last frame. Result files are written under temporary names and renamed, and each one's size and SHA-256 are
+recorded for the results listing.
+"""
+
+from __future__ import annotations
+
+import mimetypes
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from api_schemas import ProcessingOptions, Region
+from drivers.errors import DeviceError
+from drivers.instrument import Instrument
+from processing.sff import FocusAccumulator, FocusResult
+from service.files import atomic_path, sha256_of, write_json
+from service.store import JobRecord, ResultRecord
+from service.versions import versions
+
+# API option name -> processing.sff option name.
+_SFF_OPTIONS = {"focus_measure": "measure", "window_px": "window", "interpolation": "interpolation",
+                "refine": "refine", "min_confidence": "min_confidence"}
+_MEDIA_TYPES = {".tiff": "image/tiff", ".png": "image/png", ".ply": "application/x-ply", ".json": "application/json"}
+
+
+def sff_options(options: ProcessingOptions) -> dict:
+    return {name: getattr(options, field) for field, name in _SFF_OPTIONS.items()}
+
+
+def run_info(job: JobRecord, px_um: float, instrument: Instrument) -> dict:
+    """Everything needed to reproduce a job: its settings, the instrument configuration, software versions."""
+    identity: dict[str, str] = {}
+    for name in ("stage", "light"):
+        try:
+            identity[name] = getattr(instrument, name).identify()
+        except DeviceError as exc:
+            identity[name] = f"unavailable: {exc}"
+    try:
+        info = instrument.camera.info()
+        identity["camera"] = f"{info.vendor} {info.model} {info.serial}"
+    except DeviceError as exc:
+        identity["camera"] = f"unavailable: {exc}"
+    return {
+        "job": job.id, "kind": job.kind, "created_at": job.created_at, "spec": job.spec, "px_um": px_um,
+        "instrument": {"name": instrument.config.name, "simulated": instrument.simulator is not None,
+                       "identity": identity, "config": instrument.config.model_dump(mode="json")},
+        "software": versions(),
+    }
+
+
+class Pipeline:
+    """Processing of one job.
+
+    Parameters
+    ----------
+    outputs
+        ``"sff"`` (dense depth) and/or ``"eff"`` (edge depth).
+    options
+        The job's processing options.
+    px_um
+        Lateral pixel size, µm, for the point clouds.
+    results_dir
+        Where the result files go.
+    info
+        The job's :func:`run_info`, copied into ``report.json``.
+    """
+
+    def __init__(self, outputs: list[str], options: ProcessingOptions, px_um: float, results_dir: Path,
+                 info: dict) -> None:
+        self.outputs = list(outputs)
+        self.options = options
+        self.px_um = px_um
+        self.results_dir = results_dir
+        self.info = info
+        self._accumulator = FocusAccumulator(edges="eff" in self.outputs, **sff_options(options))
+        self._processing_s = 0.0
+        self._first_slice_at: float | None = None
+
+    def add(self, image: np.ndarray, z_um: float) -> None:
+        started = time.perf_counter()
+        if self._first_slice_at is None:
+            self._first_slice_at = started
+        self._accumulator.add(image, z_um)
+        self._processing_s += time.perf_counter() - started
+
+    def finish(self, job_id: str, warn: Callable[[str], None]) -> list[ResultRecord]:
+        """Finish processing and write the result files; returns them for the results listing."""
+        started = time.perf_counter()
+        z = self._accumulator.z_um
+        summary: dict = {"slices": int(z.size), "z_range_um": [float(z.min()), float(z.max())], "px_um": self.px_um}
+        written: list[tuple[str, str]] = []
+        if "sff" in self.outputs:
+            dense = self._accumulator.result()
+            summary["sff"] = _dense_summary(dense)
+            written += self._write_dense(dense)
+            if self.options.step_height is not None:
+                summary["step_height"] = _step_height(dense.depth_um, self.options, warn)
+        elif self.options.step_height is not None:
+            warn("step_height needs the sff output; it was not computed")
+        if "eff" in self.outputs:
+            summary["eff"], files = self._write_edges()
+            written += files
+        finish_s = time.perf_counter() - started
+        summary["timings_s"] = {
+            "processing_during_acquisition": round(self._processing_s, 4),
+            "finish": round(finish_s, 4),
+            "first_slice_to_results": round(time.perf_counter() - (self._first_slice_at or started), 4),
+        }
+        report = {"job": job_id, **summary, "options": self.options.model_dump(mode="json"), "run": self.info}
+        write_json(self.results_dir / "report.json", report)
+        written.append(("report.json", "Summary numbers, timings, all settings, instrument and software versions."))
+        return [self._record(job_id, name, description) for name, description in written]
+
+    def _record(self, job_id: str, name: str, description: str) -> ResultRecord:
+        path = self.results_dir / name
+        media_type = _MEDIA_TYPES.get(path.suffix) or mimetypes.guess_type(name)[0] or "application/octet-stream"
+        return ResultRecord(job_id=job_id, name=name, media_type=media_type, size_bytes=path.stat().st_size,
+                            sha256=sha256_of(path), description=description)
+
+    def _write_dense(self, dense: FocusResult) -> list[tuple[str, str]]:
+        raise NotImplementedError
+
+    def _write_edges(self) -> tuple[dict, list[tuple[str, str]]]:
+        raise NotImplementedError
+
+
+def _dense_summary(dense: FocusResult) -> dict:
+    valid = dense.valid
+    depth = dense.depth_um[valid]
+    return {
+        "valid_fraction": round(float(valid.mean()), 6),
+        "depth_um": {"min": float(depth.min()), "max": float(depth.max()), "mean": float(depth.mean()),
+                     "median": float(np.median(depth))} if depth.size else None,
+        "mean_confidence": round(float(dense.confidence.mean()), 6),
+        "outliers_removed": int(dense.outliers.sum()),
+        "options": {k: v for k, v in dense.options.items()},
+    }
+
+
+def _region(depth_um: np.ndarray, region: Region, name: str) -> np.ndarray:
+    height, width = depth_um.shape
+    if region.x + region.width > width or region.y + region.height > height:
+        raise ValueError(f"processing.step_height.{name}: region {region.model_dump()} extends beyond the "
+                         f"{width}x{height} depth map")
+    values = depth_um[region.y:region.y + region.height, region.x:region.x + region.width]
+    return values[np.isfinite(values)]
+
+
+def _step_height(depth_um: np.ndarray, options: ProcessingOptions, warn: Callable[[str], None]) -> dict | None:
+    spec = options.step_height
+    reference = _region(depth_um, spec.reference, "reference")
+    measure = _region(depth_um, spec.measure, "measure")
+    if reference.size == 0 or measure.size == 0:
+        warn("step_height: a region has no valid points; the step height was not computed")
+        return None
+    return {"step_height_um": float(np.median(measure) - np.median(reference)),
+            "reference_median_um": float(np.median(reference)), "measure_median_um": float(np.median(measure)),
+            "reference_valid_points": int(reference.size), "measure_valid_points": int(measure.size)}

@@ -1,0 +1,121 @@
+"""Direct control of the head: status, stage, light, camera snapshot, emergency stop."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Annotated, Iterator
+
+import cv2
+from fastapi import APIRouter, Body, Depends, Query
+from fastapi.responses import Response
+
+from api_schemas import EmergencyStop, InstrumentStatus, LightSet, StageMove
+from api_schemas.common import error_responses
+from drivers.instrument import Instrument
+from service.auth import require_role
+from service.deps import Service, admin, operator, service, viewer
+from service.errors import ApiError
+from service.store import KeyRecord
+
+router = APIRouter(prefix="/instrument", tags=["instrument"])
+config_router = APIRouter(tags=["configuration"])
+_DIRECT = error_responses(401, 403, 409, 422, 503)
+
+
+def status_of(instrument: Instrument) -> InstrumentStatus:
+    return InstrumentStatus(**instrument.status().as_dict(), px_um=instrument.config.optics.px_um,
+                            simulated=instrument.simulator is not None)
+
+
+@contextmanager
+def _direct(instrument: Instrument) -> Iterator[Instrument]:
+    """Hold the hardware for one direct command: 409 while a job owns it, 503 while the emergency stop is latched.
+
+    The light and stage stay as the command leaves them (``safe_on_exit=False``): the operator has just set them.
+    """
+    with instrument.session("api", safe_on_exit=False) as head:
+        yield head
+
+
+@router.get("", response_model=InstrumentStatus, summary="Status of the head",
+            responses=error_responses(401))
+def get_status(_: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> InstrumentStatus:
+    return status_of(svc.instrument)
+
+
+@router.post("/stage/move", response_model=InstrumentStatus, summary="Move the stage and wait until settled",
+             responses=_DIRECT)
+def move(body: StageMove, _: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
+    with _direct(svc.instrument) as head:
+        stage = head.stage
+        low, high = stage.travel_um()
+        if not low <= body.z_um <= high:
+            raise ApiError(422, f"{body.z_um:g} µm is outside the stage's travel {low:g}..{high:g} µm", field="z_um")
+        if not stage.is_referenced():
+            raise ApiError(409, "the stage is not referenced: POST /api/v1/instrument/stage/home first",
+                           field="z_um")
+        timeout_s = body.timeout_s or (head.config.stage.timeout_s
+                                       + 2.0 * abs(body.z_um - stage.position_um()) / stage.velocity_um_s())
+        stage.move_and_wait(body.z_um, timeout_s=timeout_s)
+    return status_of(svc.instrument)
+
+
+@router.post("/stage/home", response_model=InstrumentStatus, summary="Reference the stage", responses=_DIRECT)
+def home(_: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
+    with _direct(svc.instrument) as head:
+        head.stage.home(timeout_s=head.config.stage.home_timeout_s)
+    return status_of(svc.instrument)
+
+
+@router.post("/light", response_model=InstrumentStatus, summary="Set the LED channels", responses=_DIRECT)
+def light(body: LightSet, _: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
+    with _direct(svc.instrument) as head:
+        unknown = sorted(set(body.channels) - set(head.light.channels()))
+        if unknown:
+            raise ApiError(422, f"unknown channel(s) {unknown}; this light has {list(head.light.channels())}",
+                           field="channels")
+        head.light.apply(body.channels)
+    return status_of(svc.instrument)
+
+
+@router.get("/camera/snapshot", summary="One camera frame as PNG",
+            responses={200: {"content": {"image/png": {}}, "description": "Mono8 or 16-bit grey PNG."}, **_DIRECT})
+def snapshot(
+    exposure_us: Annotated[float | None, Query(gt=0, description="Set the exposure first, µs (operator).")] = None,
+    gain_db: Annotated[float | None, Query(ge=0, description="Set the gain first, dB (operator).")] = None,
+    key: KeyRecord = Depends(viewer),
+    svc: Service = Depends(service),
+) -> Response:
+    if exposure_us is not None or gain_db is not None:
+        require_role(key, "operator")
+    with _direct(svc.instrument) as head:
+        settings = head.camera.configure(exposure_us=exposure_us, gain_db=gain_db)
+        frame = head.camera.grab(1, timeout_s=head.config.camera.timeout_s + settings.exposure_us * 1e-6)[0]
+    ok, png = cv2.imencode(".png", frame.image)
+    if not ok:
+        raise ApiError(500, "the frame could not be encoded as PNG")
+    return Response(png.tobytes(), media_type="image/png",
+                    headers={"X-Frame-Id": str(frame.frame_id), "X-Exposure-Us": f"{frame.exposure_us:g}"})
+
+
+@router.post("/stop", response_model=InstrumentStatus, summary="Emergency stop",
+             responses=error_responses(401, 403))
+def stop(body: Annotated[EmergencyStop | None, Body()] = None, _: KeyRecord = Depends(operator),
+         svc: Service = Depends(service)) -> InstrumentStatus:
+    """Stops the stage, switches the light off and aborts acquisition at once, also while a job runs (that job
+    fails with the reason). Latches: hardware jobs stay queued and direct commands answer 503 until `reset`."""
+    svc.instrument.emergency_stop((body or EmergencyStop()).reason)
+    return status_of(svc.instrument)
+
+
+@router.post("/reset", response_model=InstrumentStatus, summary="Release the emergency stop",
+             responses=error_responses(401, 403))
+def reset(_: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
+    svc.instrument.reset()
+    svc.queue.wake()
+    return status_of(svc.instrument)
+
+
+@config_router.get("/config", summary="The instrument configuration in force", responses=error_responses(401, 403))
+def configuration(_: KeyRecord = Depends(admin), svc: Service = Depends(service)) -> dict:
+    return svc.instrument.config.model_dump(mode="json")

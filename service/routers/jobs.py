@@ -1,0 +1,206 @@
+"""Jobs: submit, list, get, cancel, follow (SSE), and their result files."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Annotated, AsyncIterator
+
+from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
+from fastapi.responses import FileResponse, StreamingResponse
+
+from api_schemas import (Job, JobPage, JobSpec, JobState, ProcessSpec, ReprocessSpec, ResultFile, ResultList,
+                         ZSweepSpec, z_positions)
+from api_schemas.common import error_responses
+from service.deps import Service, operator, service, viewer
+from service.errors import ApiError
+from service.files import safe_name
+from service.store import JobRecord, KeyRecord, utc
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+KEEPALIVE_S = 15.0
+_EXAMPLES = {
+    "zsweep-range": {"summary": "Z-sweep over a range, dense and edge results",
+                     "value": {"kind": "zsweep", "z_um": {"start": 0, "stop": 200, "step": 6}, "exposure_us": 2000,
+                               "light": {"A": 40}, "outputs": ["sff", "eff"]}},
+    "zsweep-list": {"summary": "Z-sweep at explicit heights",
+                    "value": {"kind": "zsweep", "z_um": [0, 5, 10, 20, 40], "outputs": ["sff"]}},
+    "process": {"summary": "Process an uploaded stack",
+                "value": {"kind": "process", "upload": "u_3f2a9c1d0b7e", "z_um": [0, 6, 12, 18],
+                          "outputs": ["sff", "eff"]}},
+    "reprocess": {"summary": "Process a finished job's raw data again",
+                  "value": {"kind": "reprocess", "job": "j_5d1c0a9e3b21", "processing": {"window_px": 5}}},
+}
+
+
+def job_resource(job: JobRecord) -> Job:
+    base = f"/api/v1/jobs/{job.id}"
+    return Job(
+        id=job.id, kind=job.kind, state=JobState(job.state), spec=job.spec, created_at=utc(job.created_at),
+        started_at=utc(job.started_at), finished_at=utc(job.finished_at),
+        progress={"phase": job.phase, "done": job.done, "total": job.total, "fraction": job.fraction},
+        error=job.error, warnings=job.warnings, url=base, events_url=f"{base}/events", results_url=f"{base}/results",
+    )
+
+
+def _get(svc: Service, job_id: str) -> JobRecord:
+    job = svc.store.job(job_id)
+    if job is None:
+        raise ApiError(404, f"no job {job_id!r}", field="job_id")
+    return job
+
+
+def _check_feasible(svc: Service, spec: ZSweepSpec | ProcessSpec | ReprocessSpec) -> None:
+    """What the schema cannot know: the stage's travel, the light's channels, the upload's slices, the raw data."""
+    if isinstance(spec, ZSweepSpec):
+        low, high = svc.instrument.stage.travel_um()
+        outside = [z for z in z_positions(spec.z_um) if not low <= z <= high]
+        if outside:
+            raise ApiError(422, f"{len(outside)} height(s) outside the stage's travel {low:g}..{high:g} µm, "
+                                f"e.g. {outside[0]:g} µm", field="z_um")
+        if spec.light:
+            channels = svc.instrument.light.channels()
+            unknown = sorted(set(spec.light) - set(channels))
+            if unknown:
+                raise ApiError(422, f"unknown channel(s) {unknown}; this light has {list(channels)}", field="light")
+    elif isinstance(spec, ProcessSpec):
+        upload = svc.store.upload(spec.upload)
+        if upload is None:
+            raise ApiError(422, f"no upload {spec.upload!r}", field="upload")
+        count = len(z_positions(spec.z_um))
+        if count != upload.shape[0]:
+            raise ApiError(422, f"{count} heights given for an upload of {upload.shape[0]} slices", field="z_um")
+    else:
+        source = svc.store.job(spec.job)
+        if source is None or source.kind != "zsweep":
+            raise ApiError(422, f"no Z-sweep job {spec.job!r}", field="job")
+        if not JobState(source.state).finished:
+            raise ApiError(422, f"job {spec.job} is {source.state}; reprocess it once it has finished", field="job")
+        if not (svc.data.raw(spec.job) / "acquisition.json").exists():
+            raise ApiError(422, f"job {spec.job} has no raw data", field="job")
+
+
+@router.post("", status_code=202, response_model=Job, summary="Submit a job",
+             responses=error_responses(401, 403, 409, 422))
+def submit(
+    response: Response,
+    spec: Annotated[JobSpec, Body(openapi_examples=_EXAMPLES)],
+    idempotency_key: Annotated[str | None, Header(
+        max_length=200, description="A retried POST with the same key and body returns the first job.")] = None,
+    key: KeyRecord = Depends(operator),
+    svc: Service = Depends(service),
+) -> Job:
+    """Queue a measurement (`zsweep`) or a processing job (`process`, `reprocess`). Answers 202 with the job;
+    follow it at `events_url` or poll `url`."""
+    _check_feasible(svc, spec)
+    payload = spec.model_dump(mode="json")
+    idempotency = None
+    if idempotency_key is not None:
+        digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+        idempotency = (key.id, idempotency_key, digest)
+    job, created = svc.store.create_job(spec.kind, payload, idempotency=idempotency)
+    if created:
+        svc.queue.publish(job.id, "state")
+        svc.queue.wake()
+    else:
+        response.headers["Idempotent-Replayed"] = "true"
+    response.headers["Location"] = f"/api/v1/jobs/{job.id}"
+    return job_resource(job)
+
+
+@router.get("", response_model=JobPage, summary="List jobs, newest first", responses=error_responses(401, 422))
+def list_jobs(
+    request: Request,
+    state: Annotated[list[JobState] | None, Query(description="Only these states (repeatable).")] = None,
+    kind: Annotated[str | None, Query(description="Only this kind.")] = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    _: KeyRecord = Depends(viewer),
+    svc: Service = Depends(service),
+) -> JobPage:
+    jobs, total = svc.store.list_jobs([s.value for s in state or ()], kind, limit, offset)
+    next_url = None
+    if offset + len(jobs) < total:
+        following = request.url.include_query_params(offset=offset + limit)
+        next_url = f"{following.path}?{following.query}"
+    return JobPage(items=[job_resource(j) for j in jobs], total=total, limit=limit, offset=offset, next=next_url)
+
+
+@router.get("/{job_id}", response_model=Job, summary="One job", responses=error_responses(401, 404))
+def get_job(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> Job:
+    return job_resource(_get(svc, job_id))
+
+
+@router.post("/{job_id}/cancel", status_code=202, response_model=Job, summary="Cancel a job",
+             responses=error_responses(401, 403, 404, 409))
+def cancel(job_id: str, _: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> Job:
+    """A queued job is cancelled at once; a running one stops at its next slice (its raw data is kept)."""
+    job = _get(svc, job_id)
+    if JobState(job.state).finished:
+        raise ApiError(409, f"job {job_id} has already {job.state}", field="job_id")
+    return job_resource(svc.queue.cancel(job_id))
+
+
+def _sse(event: dict) -> str:
+    data = {k: v for k, v in event.items() if k != "id"}
+    return f"id: {event.get('id', 0)}\nevent: {event['type']}\ndata: {json.dumps(data)}\n\n"
+
+
+@router.get("/{job_id}/events", summary="Follow a job as Server-Sent Events",
+            responses={200: {"content": {"text/event-stream": {}},
+                             "description": "`event: state|progress|warning`, `data:` a JobEvent as JSON. The "
+                                            "first event is the job's current state; the stream ends after the "
+                                            "event that reports a final state."},
+                       **error_responses(401, 404)})
+async def events(job_id: str, request: Request, _: KeyRecord = Depends(viewer),
+                 svc: Service = Depends(service)) -> StreamingResponse:
+    _get(svc, job_id)
+    subscription = svc.bus.subscribe(job_id)
+
+    async def stream() -> AsyncIterator[str]:
+        with subscription:
+            job = svc.store.job(job_id)
+            yield _sse({"type": "state", "job": job.id, "state": job.state, "message": job.error,
+                        "progress": {"phase": job.phase, "done": job.done, "total": job.total,
+                                     "fraction": job.fraction}})
+            if JobState(job.state).finished:
+                return
+            while not await request.is_disconnected():
+                event = await subscription.get(KEEPALIVE_S)
+                if event is None:
+                    yield ": keep-alive\n\n"
+                    continue
+                yield _sse(event)
+                if event["type"] == "state" and JobState(event["state"]).finished:
+                    return
+
+    return StreamingResponse(stream(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
+@router.get("/{job_id}/results", response_model=ResultList, summary="The job's result files",
+            responses=error_responses(401, 404))
+def results(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> ResultList:
+    _get(svc, job_id)
+    items = [ResultFile(name=r.name, media_type=r.media_type, size_bytes=r.size_bytes, sha256=r.sha256,
+                        description=r.description, url=f"/api/v1/jobs/{job_id}/results/{r.name}")
+             for r in svc.store.results(job_id)]
+    return ResultList(job=job_id, items=items)
+
+
+@router.get("/{job_id}/results/{name}", summary="Download one result file",
+            responses={200: {"content": {"application/octet-stream": {}},
+                             "description": "The file; `ETag` is its SHA-256."},
+                       **error_responses(401, 404, 422)})
+def download(job_id: str, name: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> FileResponse:
+    _get(svc, job_id)
+    try:
+        safe_name(name, what="name")
+    except ValueError as exc:
+        raise ApiError(422, str(exc).removeprefix("name: "), field="name") from None
+    found = {r.name: r for r in svc.store.results(job_id)}.get(name)
+    if found is None:
+        raise ApiError(404, f"job {job_id} has no result {name!r}", field="name")
+    return FileResponse(svc.data.result(job_id, name), media_type=found.media_type, filename=name,
+                        headers={"ETag": f'"{found.sha256}"'})

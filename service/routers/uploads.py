@@ -1,0 +1,75 @@
+"""Uploads: a focus stack that `process` jobs name."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import time
+from pathlib import Path
+
+from fastapi import APIRouter, Depends, UploadFile
+
+from api_schemas import Upload
+from api_schemas.common import error_responses
+from service.deps import Service, operator, service, viewer
+from service.errors import ApiError
+from service.stacks import inspect_stack
+from service.store import KeyRecord, UploadRecord, new_id, utc
+
+router = APIRouter(prefix="/uploads", tags=["uploads"])
+_CHUNK = 1 << 20
+
+
+def _resource(record: UploadRecord) -> Upload:
+    return Upload(id=record.id, filename=record.filename, format=record.format, size_bytes=record.size_bytes,
+                  sha256=record.sha256, shape=record.shape, dtype=record.dtype,
+                  created_at=utc(record.created_at))
+
+
+@router.post("", status_code=201, response_model=Upload, summary="Upload a focus stack",
+             responses=error_responses(400, 401, 403, 413, 422))
+async def upload(file: UploadFile, _: KeyRecord = Depends(operator),
+                 svc: Service = Depends(service)) -> Upload:
+    """Multipart with one part `file`: a multi-page TIFF or a `.npy` array, (K, H, W) of uint8, uint16, float32
+    or float64, K between 3 and 1000; the request may be at most the configured limit (default 1 GiB) and must
+    declare its Content-Length. Then submit `{"kind": "process", "upload": ID, "z_um": [...]}`."""
+    upload_id = new_id("u")
+    target_dir = svc.data.upload(upload_id)
+    target_dir.mkdir(parents=True)
+    tmp = target_dir / ".stack.part"
+    try:
+        size, sha256 = await _receive(file, tmp)
+        try:
+            fmt, shape, dtype = inspect_stack(tmp)
+        except ValueError as exc:
+            raise ApiError(422, str(exc), field="file") from None
+        os.replace(tmp, svc.data.upload_stack(upload_id, fmt))
+    except BaseException:
+        shutil.rmtree(target_dir, ignore_errors=True)
+        raise
+    record = UploadRecord(id=upload_id, filename=file.filename or "", format=fmt, size_bytes=size, sha256=sha256,
+                          shape=shape, dtype=dtype, created_at=time.time())
+    svc.store.add_upload(record)
+    return _resource(record)
+
+
+async def _receive(file: UploadFile, path: Path) -> tuple[int, str]:
+    """Copy the part to ``path`` (fsynced); the body's size was limited by :class:`service.limits.BodyLimit`."""
+    digest, size = hashlib.sha256(), 0
+    with path.open("wb") as out:
+        while chunk := await file.read(_CHUNK):
+            size += len(chunk)
+            digest.update(chunk)
+            out.write(chunk)
+        out.flush()
+        os.fsync(out.fileno())
+    return size, digest.hexdigest()
+
+
+@router.get("/{upload_id}", response_model=Upload, summary="One upload", responses=error_responses(401, 404))
+def get_upload(upload_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> Upload:
+    record = svc.store.upload(upload_id)
+    if record is None:
+        raise ApiError(404, f"no upload {upload_id!r}", field="upload_id")
+    return _resource(record)
