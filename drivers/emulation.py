@@ -15,6 +15,7 @@ from __future__ import annotations
 import abc
 import os
 import select
+import signal
 import socket
 import sys
 import tempfile
@@ -310,6 +311,9 @@ def serve(kind: str, *, pty: bool, tcp_port: int | None, out: TextIO = sys.stdou
         servers.append(EmulatorServer(emulator, pty=True))
     if tcp_port is not None:
         servers.append(EmulatorServer(emulator, tcp_port=tcp_port))
+    # SIGTERM (how a supervisor or a test ends the process) stops serving like Ctrl-C, so the pty link is removed.
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if in_main else None
     try:
         for server in servers:
             server.start()
@@ -322,3 +326,9 @@ def serve(kind: str, *, pty: bool, tcp_port: int | None, out: TextIO = sys.stdou
     finally:
         for server in servers:
             server.stop()
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt

@@ -5,6 +5,8 @@ from __future__ import annotations
 import io
 import os
 import re
+import subprocess
+import sys
 import threading
 import time
 
@@ -167,6 +169,25 @@ def test_serve_prints_the_urls_and_shares_one_controller():
         worker.join(timeout=5.0)
     assert not worker.is_alive()
     assert not os.path.exists(pty_url)  # the link is removed when serving ends
+
+
+def test_serve_ends_cleanly_on_sigterm():
+    process = subprocess.Popen([sys.executable, "-c", "from drivers.emulation import serve; "
+                                "serve('stage', pty=True, tcp_port=None)"],
+                               stdout=subprocess.PIPE, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+    try:
+        line = process.stdout.readline()
+        assert line.startswith("stage emulator: "), line
+        link = line.split(": ", 1)[1].strip()
+        port = serial.serial_for_url(link, timeout=0.05)
+        assert ask(port, b"ERR?\n") == b"0\n"
+        port.close()
+        process.terminate()
+        assert process.wait(timeout=10) == 0
+        assert not os.path.exists(os.path.dirname(link))
+    finally:
+        process.kill()
+        process.wait(timeout=10)
 
 
 def test_bad_arguments():
