@@ -715,7 +715,11 @@ class GenicamCamera(Camera):
                 continue
             host_time_s = time.time()
             with buffer:  # requeued on leaving the block: copy out and go
-                component = buffer.payload.components[0]
+                components = buffer.payload.components if buffer.payload is not None else []
+                if not components:
+                    raise ProtocolError(f"buffer carries no image (payload type {buffer.payload_type})",
+                                        device=_DEVICE, command="grab")
+                component = components[0]
                 pixel_format = component.data_format
                 image = _copy_image(component.data, component.width, component.height, pixel_format)
                 frame_id, timestamp_ns = _buffer_ids(buffer.module, ia)
