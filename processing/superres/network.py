@@ -1,0 +1,172 @@
+"""The multi-frame resolution-enhancement network of seed 000 (section III), in torch.
+
+Layout (seed 000, Fig. 3 and section III-A/C): the base frame, bilinearly up-sampled to the output size, goes
+through the single-frame branch (a 3x3 convolution and two residual blocks); a registration network sees base and
+auxiliary frame down-sampled to 64x64 (convolutions, ReLU, max-pooling, fully connected layers, tanh) and predicts
+the translation (theta_x, theta_y) of each auxiliary frame (eq. 1); the auxiliary frames are translated by it,
+up-sampled and passed through the auxiliary branch (same structure, weights shared between auxiliary frames); the
+two feature stacks are merged and post-processed by two residual blocks into the output. 3x3 kernels everywhere,
+LeakyReLU except in the registration network. Trained at x2; any scale is applied through the bilinear front.
+
+Choices the seed leaves open, made here: the auxiliary features are averaged over the auxiliary frames (so the
+network takes any number of frames >= 2; seed 000 uses 4); the output adds the up-sampled base frame (a global
+residual); theta is in the normalised coordinates of ``torch.nn.functional.affine_grid`` (tanh's [-1, 1] spans
+the frame).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ._checks import check_burst, check_scale, resolve_device
+
+WEIGHTS_PATH = Path(__file__).with_name("weights") / "mfsr_x2.pt"
+REG_SIZE_PX = 64
+
+
+class ResBlock(nn.Module):
+    """conv 3x3 - LeakyReLU - conv 3x3, plus the input."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.body = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1), nn.LeakyReLU(0.1, inplace=True),
+                                  nn.Conv2d(channels, channels, 3, padding=1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
+
+
+def _branch(in_channels: int, channels: int, n_blocks: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(in_channels, channels, 3, padding=1), nn.LeakyReLU(0.1, inplace=True),
+                         *[ResBlock(channels) for _ in range(n_blocks)])
+
+
+class RegistrationNet(nn.Module):
+    """(base, auxiliary) at 64x64 -> translation (theta_x, theta_y) of the auxiliary frame, through tanh."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(2, 16, 3, padding=1), nn.ReLU(inplace=True), nn.MaxPool2d(2),
+            nn.Conv2d(16, 32, 3, padding=1), nn.ReLU(inplace=True), nn.MaxPool2d(2),
+            nn.Conv2d(32, 64, 3, padding=1), nn.ReLU(inplace=True), nn.MaxPool2d(2))
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(64 * 8 * 8, 128), nn.ReLU(inplace=True), nn.Linear(128, 2),
+                                  nn.Tanh())
+        # Start from the identity: no translation until the data say otherwise.
+        nn.init.zeros_(self.head[-2].weight)
+        nn.init.zeros_(self.head[-2].bias)
+
+    def forward(self, base: torch.Tensor, aux: torch.Tensor) -> torch.Tensor:
+        pair = torch.cat([base, aux], dim=1)
+        pair = F.interpolate(pair, size=(REG_SIZE_PX, REG_SIZE_PX), mode="bilinear", align_corners=False,
+                             antialias=True)
+        return self.head(self.features(pair))
+
+
+class MultiFrameSR(nn.Module):
+    """Seed 000's multi-frame resolution-enhancement model.
+
+    Parameters
+    ----------
+    channels : int
+        Feature channels of the branches and the post-processing.
+    n_blocks : int
+        Residual blocks per branch and in the post-processing (seed 000: 2).
+    """
+
+    def __init__(self, channels: int = 24, n_blocks: int = 2) -> None:
+        super().__init__()
+        self.channels, self.n_blocks = channels, n_blocks
+        self.registration = RegistrationNet()
+        self.single = _branch(1, channels, n_blocks)
+        self.auxiliary = _branch(1, channels, n_blocks)
+        self.post = nn.Sequential(_branch(2 * channels, channels, n_blocks), nn.Conv2d(channels, 1, 3, padding=1))
+
+    def translations(self, frames: torch.Tensor) -> torch.Tensor:
+        """(B, K-1, 2) theta of every auxiliary frame of ``frames`` (B, K, h, w)."""
+        b, k = frames.shape[:2]
+        base = frames[:, :1].expand(-1, k - 1, -1, -1).reshape(b * (k - 1), 1, *frames.shape[2:])
+        aux = frames[:, 1:].reshape(b * (k - 1), 1, *frames.shape[2:])
+        return self.registration(base, aux).reshape(b, k - 1, 2)
+
+    def forward(self, frames: torch.Tensor, scale: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Super-resolve (B, K, h, w) bursts to (B, 1, h*scale, w*scale); also returns theta (B, K-1, 2)."""
+        b, k, h, w = frames.shape
+        size = (h * scale, w * scale)
+        theta = self.translations(frames)
+        # affine_grid samples the input at A @ p: sampling at p + theta moves the auxiliary content by -theta.
+        eye = torch.eye(2, dtype=frames.dtype, device=frames.device).expand(b * (k - 1), 2, 2)
+        grid = F.affine_grid(torch.cat([eye, theta.reshape(-1, 2, 1)], dim=2), (b * (k - 1), 1, h, w),
+                             align_corners=False)
+        aligned = F.grid_sample(frames[:, 1:].reshape(b * (k - 1), 1, h, w), grid, mode="bilinear",
+                                padding_mode="border", align_corners=False)
+        up_base = F.interpolate(frames[:, :1], size=size, mode="bilinear", align_corners=False)
+        up_aux = F.interpolate(aligned, size=size, mode="bilinear", align_corners=False)
+        single = self.single(up_base)
+        multi = self.auxiliary(up_aux).reshape(b, k - 1, self.channels, *size).mean(dim=1)
+        return up_base + self.post(torch.cat([single, multi], dim=1)), theta
+
+
+def theta_from_shifts(shifts_px: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+    """Normalised theta that aligns frames displaced by ``shifts_px`` (..., 2) (dx, dy) on frames of ``shape``."""
+    h, w = shape
+    return torch.stack([shifts_px[..., 0] * 2.0 / w, shifts_px[..., 1] * 2.0 / h], dim=-1)
+
+
+def load_model(path: str | Path = WEIGHTS_PATH, device: str | torch.device = "cpu") -> MultiFrameSR:
+    """The trained model in eval mode; ``path`` is a checkpoint written by ``bench/train_superres.py``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no network weights at {path}; train them with bench/train_superres.py")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    model = MultiFrameSR(channels=int(ckpt["channels"]), n_blocks=int(ckpt["n_blocks"]))
+    model.load_state_dict(ckpt["state_dict"])
+    return model.to(device).eval()
+
+
+_CACHE: dict[tuple[str, str], MultiFrameSR] = {}
+
+
+def network_super_resolve(frames, scale: int, *, weights: str | Path = WEIGHTS_PATH,
+                          device: str | torch.device | None = None) -> np.ndarray:
+    """Super-resolve a burst with seed 000's network.
+
+    Parameters
+    ----------
+    frames : (K, H, W) array_like or sequence of 2-D arrays
+        The burst, K >= 2; frame 0 is the base frame whose geometry the output keeps.
+    scale : int
+        Output pixels per input pixel (trained at 2; larger factors go through the bilinear front).
+    weights : str or Path
+        Checkpoint; default the committed ``weights/mfsr_x2.pt``.
+    device : str or torch.device, optional
+        Default CUDA when available, else CPU.
+
+    Returns
+    -------
+    ndarray
+        (H * scale, W * scale) float32 image in the input's intensity scale.
+
+    References
+    ----------
+    Seed 000, "Multi-frame resolution-enhanced autostereoscopic system for on-machine 3D surface metrology",
+    section III, Fig. 3, eq. (1)-(2).
+    """
+    stack = check_burst(frames)
+    scale = check_scale(scale)
+    dev = resolve_device(device)
+    key = (str(Path(weights).resolve()), str(dev))
+    if key not in _CACHE:
+        _CACHE[key] = load_model(weights, dev)
+    model = _CACHE[key]
+    lo, hi = np.percentile(stack[0], [0.5, 99.5])
+    span = float(hi - lo) if hi > lo else 1.0
+    x = torch.from_numpy((stack - np.float32(lo)) / np.float32(span)).to(dev)[None]
+    with torch.inference_mode():
+        out, _ = model(x, scale)
+    return (out[0, 0].float().cpu().numpy() * span + lo).astype(np.float32)

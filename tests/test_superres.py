@@ -1,0 +1,181 @@
+"""Registration, forward model, bicubic and classical super-resolution (processing.superres), on simulated bursts.
+
+Bursts: the simulator's focus-stack renderer with machine vibration (registration accuracy at its default sensor
+noise), and the forward model + the simulator's sensor for aliased bursts of held-out images (super-resolution).
+PSNR convention: data range 1.0 (irradiance), a border of 4 input pixels cropped.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.sim import render_focus_stack, surfaces
+from processing.superres import RegistrationError, degrade, map_super_resolve, register, shift_and_add, super_resolve
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from superres_data import load_gray, make_burst, texture  # noqa: E402
+
+CROP_PX = 4
+
+
+def psnr(ref: np.ndarray, est: np.ndarray, scale: int) -> float:
+    c = CROP_PX * scale
+    err = ref[c:-c, c:-c].astype(np.float64) - est[c:-c, c:-c]
+    return float(10 * np.log10(1.0 / np.mean(err**2)))
+
+
+def aliased_burst(image: np.ndarray, scale: int, seed: int = 1, n: int = 4, psf_sigma_px: float = 0.3):
+    rng = np.random.default_rng(seed)
+    shifts = rng.uniform(-1.0, 1.0, (n, 2))
+    shifts[0] = 0.0
+    frames, gt = make_burst(image, shifts, scale, psf_sigma_px, rng)
+    return frames, gt, shifts
+
+
+# ---------------------------------------------------------------- forward model
+
+
+def test_forward_model_is_area_average_and_exact_shift():
+    hr = load_gray("camera")[:128, :128]
+    lr = degrade(hr, [[0.0, 0.0], [1.0, 0.0], [0.0, -2.0]], 2, psf_sigma_px=0.0, margin_px=4)
+    area = cv2.resize(hr, (64, 64), interpolation=cv2.INTER_AREA)
+    assert np.abs(lr[0] - area[4:-4, 4:-4]).max() < 1e-5
+    # +dx moves the content to larger x; dy = -2 moves it up.
+    assert np.abs(lr[1] - np.roll(area, 1, axis=1)[4:-4, 4:-4]).max() < 1e-5
+    assert np.abs(lr[2] - np.roll(area, -2, axis=0)[4:-4, 4:-4]).max() < 1e-5
+
+
+def test_forward_model_half_pixel_shift_at_x2_is_one_output_pixel():
+    hr = texture(3, 128)
+    lr = degrade(hr, [[0.5, 0.0]], 2, psf_sigma_px=0.4, margin_px=5)
+    ref = degrade(np.roll(hr, 1, axis=1), [[0.0, 0.0]], 2, psf_sigma_px=0.4, margin_px=5)
+    assert np.abs(lr - ref).max() < 1e-5
+
+
+def test_forward_model_rejects_bad_input():
+    with pytest.raises(ValueError, match="multiple of scale"):
+        degrade(np.zeros((33, 32)), [[0, 0]], 2)
+    with pytest.raises(ValueError, match=r"shifts_px must have shape \(K, 2\)"):
+        degrade(np.zeros((32, 32)), [0, 0], 2)
+    with pytest.raises(ValueError, match="psf_sigma_px"):
+        degrade(np.zeros((32, 32)), [[0, 0]], 2, psf_sigma_px=-1.0)
+
+
+# ---------------------------------------------------------------- registration
+
+
+def test_register_reaches_goal_on_simulator_bursts():
+    """<= 0.02 px RMS per axis on the simulator's vibrating focus stack at its default sensor noise."""
+    errors = []
+    for seed in range(3):
+        surface = surfaces.tilted_plane((160, 160), 0.69, slope_x=0.0)
+        fs = render_focus_stack(surface, np.zeros(4), vibration_rms_px=1.0, seed=seed)
+        true = fs.offsets_px - fs.offsets_px[0]
+        est = register(fs.stack)
+        assert est.shape == (4, 2) and np.all(est[0] == 0)
+        errors.append(est[1:] - true[1:])
+    rms = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
+    assert rms <= 0.02, rms
+
+
+def test_register_beats_phase_correlation_on_aliased_bursts():
+    """Phase correlation alone is biased by ~0.1 px here; the refinement takes it below 0.02 px."""
+    est_err, pc_err = [], []
+    for name in ("camera", "brick"):
+        frames, _, shifts = aliased_burst(load_gray(name)[:256, :256], 4, seed=2)
+        est_err.append(register(frames)[1:] - shifts[1:])
+        window = cv2.createHanningWindow(frames.shape[:0:-1], cv2.CV_32F)
+        pc = [cv2.phaseCorrelate(frames[0], f, window)[0] for f in frames[1:]]
+        pc_err.append(np.array(pc) - shifts[1:])
+    rms = float(np.sqrt(np.mean(np.concatenate(est_err) ** 2)))
+    rms_pc = float(np.sqrt(np.mean(np.concatenate(pc_err) ** 2)))
+    assert rms <= 0.02, rms
+    assert rms_pc > 3 * rms, (rms_pc, rms)
+
+
+def test_register_raises_for_offsets_beyond_limit():
+    image = texture(5, 128)
+    moved = np.roll(image, 12, axis=1)
+    with pytest.raises(RegistrationError, match=r"frames\[1\].*exceeds max_shift_px=8"):
+        register([image, moved], max_shift_px=8)
+
+
+def test_register_raises_for_unrelated_frame():
+    rng = np.random.default_rng(0)
+    image = texture(5, 128)
+    with pytest.raises(RegistrationError, match=r"frames\[2\]: phase-correlation peak"):
+        register([image, np.roll(image, 1, axis=0), rng.random((128, 128), dtype=np.float32)])
+
+
+@pytest.mark.parametrize(
+    ("frames", "message"),
+    [
+        ([np.zeros((64, 64), np.uint8)], r"frames must hold at least 2 frame\(s\), got 1"),
+        ([np.zeros((64, 64)), np.zeros((64, 60))], r"frames\[1\] has shape \(64, 60\), frames\[0\] has \(64, 64\)"),
+        ([np.zeros((64, 64), np.uint8), np.zeros((64, 64), np.uint16)], "frames mixes dtypes"),
+        ([np.zeros((64, 64)), np.full((64, 64), np.nan)], r"frames\[1\] holds NaN"),
+        ([np.zeros((64, 64, 3)), np.zeros((64, 64, 3))], r"frames\[0\] must be a 2-D grayscale frame"),
+        ([np.zeros((8, 8)), np.zeros((8, 8))], "at least 16x16"),
+    ],
+)
+def test_register_rejects_bad_bursts(frames, message):
+    with pytest.raises(ValueError, match=message):
+        register(frames)
+
+
+# ---------------------------------------------------------------- super-resolution
+
+
+def test_super_resolve_rejects_bad_arguments():
+    frames = np.zeros((4, 32, 32), np.float32)
+    with pytest.raises(ValueError, match="method must be one of"):
+        super_resolve(frames, 2, method="lanczos")
+    with pytest.raises(ValueError, match="scale must be an integer from 2 to 8, got 1.5"):
+        super_resolve(frames, 1.5)
+    with pytest.raises(ValueError, match=r"frames must hold at least 2 frame\(s\), got 1"):
+        super_resolve(frames[:1], 2, method="classical")
+    with pytest.raises(ValueError, match=r"shifts_px must have shape \(4, 2\)"):
+        map_super_resolve(frames, np.zeros((3, 2)), 2)
+    with pytest.raises(ValueError, match="data_norm must be 'l1' or 'l2'"):
+        map_super_resolve(frames, np.zeros((4, 2)), 2, data_norm="huber")
+
+
+def test_bicubic_keeps_intensity_scale_and_geometry():
+    frames, gt, _ = aliased_burst(texture(7, 256), 2)
+    dn = np.clip(frames * 4095, 0, 4095).astype(np.uint16)
+    out = super_resolve(dn, 2, method="bicubic")
+    assert out.dtype == np.float32 and out.shape == (2 * dn.shape[1], 2 * dn.shape[2])
+    assert psnr(gt, out / 4095, 2) > 25.0
+
+
+def test_shift_and_add_places_samples_on_output_grid():
+    hr = texture(4, 192)
+    shifts = np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.5, 0.5]])
+    lr = degrade(hr, shifts, 2, psf_sigma_px=0.0, margin_px=4)
+    sa = shift_and_add(lr, shifts, 2)
+    # Half-pixel offsets at x2 fill every output pixel n exactly once, with the 2x2 box mean of hr[n-1 .. n]
+    # (output pixel n of the frames is hr pixel n + 8 after the 4-px margin).
+    box = (hr + np.roll(hr, 1, 0) + np.roll(hr, 1, 1) + np.roll(hr, (1, 1), (0, 1))) / 4
+    assert np.abs(sa - box[8:-8, 8:-8]).max() < 1e-5
+
+
+@pytest.mark.parametrize("name", ["camera", "brick"])
+def test_classical_x2_beats_bicubic_and_its_single_frame_run(name):
+    frames, gt, shifts = aliased_burst(load_gray(name)[:192, :192], 2)
+    bicubic = psnr(gt, super_resolve(frames, 2, method="bicubic"), 2)
+    classical = psnr(gt, super_resolve(frames, 2, method="classical"), 2)
+    single = psnr(gt, map_super_resolve(frames[:1], shifts[:1], 2), 2)
+    assert classical > bicubic + 2.0, (classical, bicubic)
+    assert classical > single + 1.5, (classical, single)
+
+
+def test_classical_x4_shape_and_gain():
+    frames, gt, _ = aliased_burst(load_gray("camera")[:256, :256], 4)
+    out = super_resolve(frames, 4, method="classical")
+    assert out.shape == (4 * frames.shape[1], 4 * frames.shape[2]) and out.dtype == np.float32
+    assert psnr(gt, out, 4) > psnr(gt, super_resolve(frames, 4, method="bicubic"), 4) + 2.0
