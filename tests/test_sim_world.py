@@ -11,7 +11,7 @@ from drivers.camera.base import Roi
 from drivers.config import InstrumentConfig, OpticsConfig, SimulatorConfig
 from drivers.instrument import Instrument
 from drivers.sim import MicroscopeOptics, SimWorld, Vibration, surfaces, world_from_config
-from drivers.sim.optics import shift_image
+from drivers.sim.filters import shift_image
 
 
 def small_sim(**changes) -> SimulatorConfig:

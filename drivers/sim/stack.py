@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.sim.optics import DefocusRenderer, MicroscopeOptics, shift_image
+from drivers.sim.filters import shift_image
+from drivers.sim.optics import DefocusRenderer, MicroscopeOptics
 from drivers.sim.sensor import SensorModel
 from drivers.sim.surfaces import Surface
 from drivers.sim.vibration import Vibration, VibrationSpectrum

@@ -24,6 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drivers.sim.filters import gaussian_blur
+
 TEXTURES = ("procedural", "image", "none")
 
 
@@ -74,9 +76,9 @@ def _check_positive(name: str, value: float) -> float:
 
 
 def _grid_um(shape: tuple[int, int], px_um: float) -> tuple[np.ndarray, np.ndarray]:
+    """x as a (1, W) row and y as an (H, 1) column: broadcasting builds full maps only where needed."""
     h, w = shape
-    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
-    return x * px_um, y * px_um
+    return np.arange(w, dtype=np.float64)[None, :] * px_um, np.arange(h, dtype=np.float64)[:, None] * px_um
 
 
 def procedural_texture(shape: tuple[int, int], px_um: float, *, scale_um: float = 3.0, seed: int = 0) -> np.ndarray:
@@ -93,7 +95,7 @@ def procedural_texture(shape: tuple[int, int], px_um: float, *, scale_um: float 
     for octave in range(4):
         sigma = sigma0_px * 2.0**octave
         noise = rng.standard_normal((h, w), dtype=np.float32)
-        layer = cv2.GaussianBlur(noise, (0, 0), sigma, borderType=cv2.BORDER_REFLECT101)
+        layer = gaussian_blur(noise, sigma)
         layer /= layer.std() + 1e-12
         out += layer / 2.0**octave * (1.0 if octave == 0 else 0.7)
     out -= out.mean()
@@ -171,10 +173,11 @@ def make_albedo(
     return np.clip(albedo, 0.0, 1.0), textured
 
 
-def _surface(height: np.ndarray, px_um: float, name: str, texture_options: dict) -> Surface:
-    albedo, textured = make_albedo(height.shape, px_um, **texture_options)
-    return Surface(height_um=np.ascontiguousarray(height, dtype=np.float64), albedo=albedo, px_um=px_um,
-                   textured=textured, name=name)
+def _surface(height: np.ndarray, shape: tuple[int, int], px_um: float, name: str,
+             texture_options: dict) -> Surface:
+    albedo, textured = make_albedo(shape, px_um, **texture_options)
+    height = np.ascontiguousarray(np.broadcast_to(height, shape), dtype=np.float64)
+    return Surface(height_um=height, albedo=albedo, px_um=px_um, textured=textured, name=name)
 
 
 def step(
@@ -192,7 +195,7 @@ def step(
     x, _ = _grid_um(shape, px_um)
     edge = (shape[1] - 1) * px_um / 2.0 if edge_x_um is None else float(edge_x_um)
     height = np.where(x >= edge, base_um + float(height_um), base_um)
-    return _surface(height, px_um, "step", texture_options)
+    return _surface(height, shape, px_um, "step", texture_options)
 
 
 def spherical_cap(
@@ -218,7 +221,7 @@ def spherical_cap(
     cx, cy = ((shape[1] - 1) * px_um / 2.0, (shape[0] - 1) * px_um / 2.0) if center_um is None else center_um
     r2 = (x - cx) ** 2 + (y - cy) ** 2
     height = np.sqrt(np.maximum(r_sphere**2 - r2, 0.0)) - (r_sphere - cap)
-    return _surface(np.maximum(height, 0.0), px_um, "spherical_cap", texture_options)
+    return _surface(np.maximum(height, 0.0), shape, px_um, "spherical_cap", texture_options)
 
 
 def truncated_pyramids(
@@ -249,7 +252,7 @@ def truncated_pyramids(
     d = np.maximum(dx, dy)
     half_base, half_top = base_frac * pitch / 2.0, top_frac * pitch / 2.0
     height = top * np.clip((half_base - d) / (half_base - half_top), 0.0, 1.0)
-    return _surface(height, px_um, "truncated_pyramids", texture_options)
+    return _surface(height, shape, px_um, "truncated_pyramids", texture_options)
 
 
 def v_grooves(
@@ -275,7 +278,7 @@ def v_grooves(
     half_v = (1.0 - land_frac) * pitch / 2.0
     d = np.abs((x % pitch) - pitch / 2.0)  # distance from the groove bottom
     height = depth * np.clip(d / half_v, 0.0, 1.0)
-    return _surface(height, px_um, "v_grooves", texture_options)
+    return _surface(height, shape, px_um, "v_grooves", texture_options)
 
 
 def tilted_plane(
@@ -292,7 +295,7 @@ def tilted_plane(
     px_um = _check_positive("px_um", px_um)
     x, y = _grid_um(shape, px_um)
     height = float(offset_um) + float(slope_x) * x + float(slope_y) * y
-    return _surface(height, px_um, "tilted_plane", texture_options)
+    return _surface(height, shape, px_um, "tilted_plane", texture_options)
 
 
 def ball_and_wire(
@@ -347,7 +350,7 @@ def ball_and_wire(
     on_wire = (x >= x0) & (x <= x1) & (across > 0)
     wire_top = zc + rw * np.sqrt(np.clip(across, 0.0, 1.0))
     height = np.where(on_wire, np.maximum(height, wire_top), height)
-    return _surface(height, px_um, "ball_and_wire", texture_options)
+    return _surface(height, shape, px_um, "ball_and_wire", texture_options)
 
 
 def from_file(path: str | Path, px_um: float, **texture_options) -> Surface:
@@ -369,4 +372,4 @@ def from_file(path: str | Path, px_um: float, **texture_options) -> Surface:
     _check_shape(height.shape)
     if not np.all(np.isfinite(height)):
         raise ValueError(f"surface file {str(path)!r}: height map contains NaN or infinite values")
-    return _surface(height, px_um, f"file:{path.name}", texture_options)
+    return _surface(height, height.shape, px_um, f"file:{path.name}", texture_options)

@@ -83,6 +83,12 @@ class SimWorld:
         self._lock = threading.Lock()
         self._truth: deque[tuple[float, float, float, float]] = deque(maxlen=history)
 
+    def place(self, surface: Surface) -> None:
+        """Put another part (or a white calibration target) under the lens."""
+        renderer = self.optics.renderer(surface)  # type: ignore[attr-defined]
+        with self._lock:
+            self.surface, self.renderer = surface, renderer
+
     # -- geometry and ground truth ---------------------------------------------------------------------------
     @property
     def sensor_height(self) -> int:
