@@ -151,7 +151,7 @@ class ZSweepSpec(_SpecBase):
     gain_db: float | None = Field(None, ge=0, description="Analog gain, dB; the configured one if unset.")
     light: dict[str, Annotated[float, Field(ge=0, le=100)]] | None = Field(
         None, description="Intensity per LED channel, %, e.g. `{\"A\": 40}`; other channels off. "
-                          "Unset: the light is left as it is.")
+                          "Unset: the first channel at 50 %.")
     settle_s: float | None = Field(None, ge=0, le=10, description="Extra wait after on-target, s; configured if unset.")
 
     model_config = {"json_schema_extra": {"examples": [
@@ -216,13 +216,14 @@ class Progress(Model):
 class Job(Model):
     """A job as the API reports it."""
 
-    id: str
-    kind: str
-    state: JobState
-    spec: JobSpec
-    created_at: datetime = Field(description="UTC.")
-    started_at: datetime | None = None
-    finished_at: datetime | None = None
+    id: str = Field(description="Job id, `j_` + 12 hex digits.", examples=["j_5d1c0a9e3b21"])
+    kind: str = Field(description="The spec's kind: `zsweep`, `process`, `reprocess`.")
+    state: JobState = Field(description="queued, running, succeeded, failed, cancelled, or interrupted (the "
+                                        "service stopped while it ran).")
+    spec: JobSpec = Field(description="The spec as accepted, defaults filled in.")
+    created_at: datetime = Field(description="Submission time, UTC.")
+    started_at: datetime | None = Field(None, description="When it started running, UTC.")
+    finished_at: datetime | None = Field(None, description="When it reached a final state, UTC.")
     progress: Progress
     error: str | None = Field(None, description="Why the job failed, was cancelled or interrupted.")
     warnings: list[str] = Field(default_factory=list)
@@ -232,18 +233,20 @@ class Job(Model):
 
 
 class JobPage(Model):
+    """One page of jobs, newest first."""
+
     items: list[Job]
     total: int = Field(description="Jobs matching the filter.")
-    limit: int
-    offset: int
+    limit: int = Field(description="Page size asked for.")
+    offset: int = Field(description="Jobs skipped before this page.")
     next: str | None = Field(None, description="URL of the next page, if any.")
 
 
 class JobEvent(Model):
     """The data of one Server-Sent Event; the SSE `event:` field repeats `type`."""
 
-    type: Literal["state", "progress", "warning"]
-    job: str
-    state: JobState
+    type: Literal["state", "progress", "warning"] = Field(description="What happened.")
+    job: str = Field(description="Job id.")
+    state: JobState = Field(description="The job's state after the event.")
     progress: Progress
     message: str | None = Field(None, description="The warning or error text, when there is one.")

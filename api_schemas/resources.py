@@ -15,11 +15,11 @@ Role = Literal["viewer", "operator", "admin"]
 class Upload(Model):
     """A stored stack that `process` jobs name."""
 
-    id: str
+    id: str = Field(description="Upload id, `u_` + 12 hex digits; name it in a `process` job.")
     filename: str = Field(description="The name the client sent (informative only).")
-    format: Literal["tiff", "npy"]
-    size_bytes: int
-    sha256: str
+    format: Literal["tiff", "npy"] = Field(description="Recognised from the file's content, not its name.")
+    size_bytes: int = Field(description="Size of the stored file, bytes.")
+    sha256: str = Field(description="Hex SHA-256 of the stored file.")
     shape: list[int] = Field(description="K, H, W: slices, rows, columns.")
     dtype: str = Field(description="numpy dtype of the pixels, e.g. `uint8`.")
     created_at: datetime
@@ -28,14 +28,14 @@ class Upload(Model):
 class ResultFile(Model):
     name: str = Field(description="File name; download at `url`.", examples=["depth.tiff"])
     media_type: str = Field(examples=["image/tiff"])
-    size_bytes: int
+    size_bytes: int = Field(description="File size, bytes.")
     sha256: str = Field(description="Hex SHA-256 of the file, to check a download.")
     description: str = Field("", description="What the file holds and in which units.")
-    url: str
+    url: str = Field(description="Where to download it.")
 
 
 class ResultList(Model):
-    job: str
+    job: str = Field(description="Job id.")
     items: list[ResultFile]
 
 
@@ -62,15 +62,15 @@ class DeviceHealth(Model):
 class InstrumentStatus(Model):
     """A snapshot of the head. Device sections are `null` when that device does not answer (see `health`)."""
 
-    name: str
+    name: str = Field(description="Name of the configured instrument.")
     owner: str | None = Field(description="Job id (or `api`) that holds the hardware now.")
-    emergency_stopped: bool
-    emergency_reason: str
+    emergency_stopped: bool = Field(description="True while the emergency stop is latched (reset to release).")
+    emergency_reason: str = Field(description="Why it was pressed; empty when not latched.")
     stage: dict | None = Field(description="position_um, target_um, on_target, moving, referenced, servo_on, "
                                            "velocity_um_s, travel_um.")
     light: dict | None = Field(description="Per channel: on, intensity_pct.")
     camera: dict | None = Field(description="info, settings (exposure_us, gain_db, pixel_format, roi), acquiring.")
-    health: dict[str, DeviceHealth]
+    health: dict[str, DeviceHealth] = Field(description="Per device: ok, or the error it gave.")
     px_um: float = Field(description="Lateral (object-side) pixel size, µm.")
     simulated: bool = Field(description="True when the simulated instrument runs.")
 
@@ -81,11 +81,12 @@ class KeyCreate(Model):
 
 
 class ApiKey(Model):
-    id: str
-    role: Role
-    label: str
-    created_at: datetime
-    revoked_at: datetime | None = None
+    id: str = Field(description="Key id (the second part of the key; not secret).")
+    role: Role = Field(description="viewer reads; operator also submits, cancels, drives the hardware; admin also "
+                                   "manages keys and reads the configuration.")
+    label: str = Field(description="Who or what uses the key.")
+    created_at: datetime = Field(description="UTC.")
+    revoked_at: datetime | None = Field(None, description="UTC; a revoked key is refused (401).")
 
 
 class NewApiKey(ApiKey):
@@ -94,6 +95,6 @@ class NewApiKey(ApiKey):
 
 class Health(Model):
     status: Literal["ok"] = "ok"
-    version: str
-    instrument: str
-    emergency_stopped: bool
+    version: str = Field(description="omm3d software version.")
+    instrument: str = Field(description="Name of the configured instrument.")
+    emergency_stopped: bool = Field(description="True while the emergency stop is latched.")

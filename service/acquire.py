@@ -1,16 +1,18 @@
 """Z-sweep acquisition on the instrument, writing the raw data as it goes.
 
-Each frame is written as ``raw/frame_KKKK.tiff`` and ``raw/acquisition.json`` (targets, positions read back,
-timestamps, exposures per slice, and whether the sweep completed) is rewritten after every slice, both atomically:
-whatever stops the sweep — a fault, a cancel, an emergency stop, the service being killed — the slices gathered so
-far are on disk and described.
+Each frame is written atomically as ``raw/frame_KKKK.tiff``, then described by one line appended (and fsynced) to
+``raw/slices.jsonl``: target, position read back, timestamps, applied exposure. ``raw/acquisition.json`` holds the
+sweep's header and, once it ends, whether it completed, why it stopped, and all slices. Whatever stops the sweep —
+a fault, a cancel, an emergency stop, the service being killed — the slices gathered so far are on disk and
+described; a line cut short by a crash is recognisably incomplete and skipped (its frame was not yet listed).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -23,6 +25,7 @@ from drivers.instrument import EmergencyStopped, Instrument
 from service.files import atomic_path, write_json
 
 ACQUISITION_FILE = "acquisition.json"
+SLICES_FILE = "slices.jsonl"
 DEFAULT_LIGHT_PCT = 50.0
 """Intensity of the light's first channel when a Z-sweep does not say (a sweep in the dark measures nothing)."""
 
@@ -38,12 +41,12 @@ class SliceRecord:
     z_um: float
     """Stage position read back right after the exposure."""
     file: str
-    frame_id: int
-    timestamp_ns: int
-    host_time_s: float
-    exposure_us: float
-    gain_db: float
-    pixel_format: str
+    frame: dict
+    """The frame's metadata (:meth:`drivers.camera.base.Frame.metadata`: id, timestamps, applied exposure...)."""
+
+    def as_dict(self) -> dict:
+        return {"index": self.index, "z_target_um": self.z_target_um, "z_um": self.z_um, "file": self.file,
+                **self.frame}
 
 
 class RawWriter:
@@ -54,35 +57,44 @@ class RawWriter:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.header = header
         self.slices: list[SliceRecord] = []
-        self._save(complete=False)
+        write_json(self.dir / ACQUISITION_FILE, {**header, "complete": False, "stopped_because": "", "slices": None})
+        self._log = (self.dir / SLICES_FILE).open("a", encoding="utf-8")
 
     def add(self, index: int, z_target_um: float, z_um: float, frame) -> SliceRecord:
         name = f"frame_{index:04d}.tiff"
         with atomic_path(self.dir / name) as tmp:
             tifffile.imwrite(tmp, frame.image, metadata={"z_um": z_um, **frame.metadata()})
-        record = SliceRecord(index=index, z_target_um=z_target_um, z_um=z_um, file=name, frame_id=frame.frame_id,
-                             timestamp_ns=frame.timestamp_ns, host_time_s=frame.host_time_s,
-                             exposure_us=frame.exposure_us, gain_db=frame.gain_db, pixel_format=frame.pixel_format)
+        record = SliceRecord(index=index, z_target_um=z_target_um, z_um=z_um, file=name, frame=frame.metadata())
+        self._log.write(json.dumps(record.as_dict()) + "\n")
+        self._log.flush()
+        os.fsync(self._log.fileno())
         self.slices.append(record)
-        self._save(complete=False)
         return record
 
     def finish(self, complete: bool, reason: str = "") -> None:
-        self._save(complete=complete, reason=reason)
-
-    def _save(self, complete: bool, reason: str = "") -> None:
+        self._log.close()
         write_json(self.dir / ACQUISITION_FILE, {**self.header, "complete": complete, "stopped_because": reason,
-                                                 "slices": [asdict(s) for s in self.slices]})
+                                                 "slices": [s.as_dict() for s in self.slices]})
 
 
-def read_raw(raw_dir: Path) -> tuple[np.ndarray, np.ndarray, dict]:
-    """The stack (K, H, W), the stage positions read back (K,) in µm, and the acquisition record."""
-    record = json.loads((raw_dir / ACQUISITION_FILE).read_text(encoding="utf-8"))
-    slices = record["slices"]
+def read_slices(raw_dir: Path) -> list[dict]:
+    """The slices recorded so far, also for a sweep that never finished (a crash's cut-off last line skipped)."""
+    slices = []
+    for line in (raw_dir / SLICES_FILE).read_text(encoding="utf-8").splitlines():
+        try:
+            slices.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return slices
+
+
+def read_raw(raw_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The stack (K, H, W) and the stage positions read back (K,) in µm."""
+    slices = read_slices(raw_dir)
     if not slices:
         raise ValueError(f"{raw_dir}: no frames were acquired")
     stack = np.stack([tifffile.imread(raw_dir / s["file"]) for s in slices])
-    return stack, np.array([s["z_um"] for s in slices], dtype=np.float64), record
+    return stack, np.array([s["z_um"] for s in slices], dtype=np.float64)
 
 
 def acquire_zsweep(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -121,7 +122,7 @@ def _status(args: argparse.Namespace) -> int:
         status = instrument.status()
         identity = {name: getattr(instrument, name).identify()
                     for name in ("stage", "light") if status.health[name].ok}
-        print(json.dumps({"identity": identity, **status.as_dict()}, indent=2, default=str))
+        print(_dumps({"identity": identity, **status.as_dict()}, indent=2, default=str))
     finally:
         for name in ("camera", "light", "stage"):
             try:
@@ -175,7 +176,7 @@ def _light(args: argparse.Namespace) -> int:
             levels = {ch: st.intensity_pct for ch, st in light.state().items() if st.on}
             levels[args.channel] = args.intensity_pct
             light.apply(levels)
-        print(json.dumps({ch: {"on": st.on, "intensity_pct": st.intensity_pct} for ch, st in light.state().items()}))
+        print(_dumps({ch: {"on": st.on, "intensity_pct": st.intensity_pct} for ch, st in light.state().items()}))
 
     return _with_device(args, "light", switch)
 
@@ -188,20 +189,33 @@ def _grab(args: argparse.Namespace) -> int:
 
     def grab(instrument: Instrument) -> None:
         camera = instrument.camera
-        cam = instrument.config.camera
-        camera.configure(exposure_us=cam.exposure_us, gain_db=cam.gain_db, pixel_format=cam.pixel_format)
-        frames = camera.grab(args.n, timeout_s=cam.timeout_s)
+        instrument.apply_camera_config()
+        frames = camera.grab(args.n, timeout_s=instrument.config.camera.timeout_s)
         args.out.mkdir(parents=True, exist_ok=True)
         records = []
         for index, frame in enumerate(frames):
             name = f"frame_{index:04d}.tiff"
             _write_atomically(args.out / name, lambda path, image=frame.image: tifffile.imwrite(path, image))
             records.append({"file": name, **frame.metadata()})
-        text = json.dumps({"camera": _camera_identity(camera), "frames": records}, indent=2, default=str)
+        text = _dumps({"camera": _camera_identity(camera), "frames": records}, indent=2, default=str)
         _write_atomically(args.out / "frames.json", lambda path: Path(path).write_text(text, encoding="utf-8"))
         print(f"{len(frames)} frame(s) written to {args.out}")
 
     return _with_device(args, "camera", grab)
+
+
+def _dumps(value: object, **options: object) -> str:
+    """JSON with NaN (a reading the device could not give, e.g. exposure on a camera without ExposureTime) as null."""
+    def clean(item: object) -> object:
+        if isinstance(item, float) and math.isnan(item):
+            return None
+        if isinstance(item, dict):
+            return {key: clean(val) for key, val in item.items()}
+        if isinstance(item, (list, tuple)):
+            return [clean(val) for val in item]
+        return item
+
+    return json.dumps(clean(value), allow_nan=False, **options)
 
 
 def _camera_identity(camera) -> dict:

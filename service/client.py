@@ -123,6 +123,19 @@ class Client:
                 on_event(event)
         return self.job(job_id)
 
+    def run(self, spec: dict | BaseModel, out_dir: str | Path | None = None, *,
+            on_event: Callable[[JobEvent], None] | None = None) -> Job:
+        """Submit, follow until finished, and (if it succeeded and ``out_dir`` is given) download every result.
+
+        What ``omm3d measure`` and ``omm3d process`` do; raises :class:`ApiError` if the job did not succeed.
+        """
+        job = self.wait(self.submit(spec).id, on_event=on_event)
+        if job.state != "succeeded":
+            raise ApiError(409, f"job {job.id} {job.state}: {job.error}")
+        if out_dir is not None:
+            self.download_all(job.id, out_dir)
+        return job
+
     def results(self, job_id: str) -> ResultList:
         return self._model(ResultList, "GET", f"/jobs/{job_id}/results")
 

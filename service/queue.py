@@ -93,7 +93,8 @@ class JobQueue:
         for job_id in self.interrupted_at_start:
             log.warning("job %s was running when the service stopped: now interrupted", job_id)
         for name, kinds in (("hardware", HARDWARE_KINDS), ("offline", OFFLINE_KINDS)):
-            thread = threading.Thread(target=self._work, args=(kinds,), name=f"omm3d-{name}", daemon=True)
+            thread = threading.Thread(target=self._work, args=(kinds, name == "hardware"), name=f"omm3d-{name}",
+                                      daemon=True)
             thread.start()
             self._threads.append(thread)
 
@@ -129,8 +130,7 @@ class JobQueue:
         })
 
     # -- workers ---------------------------------------------------------------------------------------------
-    def _work(self, kinds: frozenset[str]) -> None:
-        hardware = kinds is HARDWARE_KINDS
+    def _work(self, kinds: frozenset[str], hardware: bool) -> None:
         while not self.stopping:
             # While the emergency stop is latched nothing moves: hardware jobs wait in the queue until reset.
             job = None if hardware and self.instrument.emergency_stopped else self.store.claim_next(kinds)
@@ -194,7 +194,7 @@ class JobQueue:
             reason = f"emergency stop: {self.instrument.emergency_reason}" if isinstance(exc, EmergencyStopped) \
                 else str(exc)
             context.finish("failed", f"{reason}; {len(writer.slices)} of {total} slices were acquired and are kept "
-                                     "as raw data; the stage was stopped and the light switched off")
+                                     "as raw data; stage stop and light off were commanded")
         except BaseException:
             consumer.abort()
             raise
@@ -207,7 +207,7 @@ class JobQueue:
             stack = load_stack(self.data.upload_stack(spec.upload, fmt), fmt)
             z_um = np.asarray(z_positions(spec.z_um), dtype=np.float64)
         else:
-            stack, z_um, _ = read_raw(self.data.raw(spec.job))
+            stack, z_um = read_raw(self.data.raw(spec.job))
         total = len(z_um)
         context.job.total = total
         try:

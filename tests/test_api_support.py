@@ -28,6 +28,9 @@ exposure_us = 1000
 [stage]
 velocity_um_s = 5000
 settle_s = 0.0
+{stage}
+[light]
+{light}
 [optics]
 magnification = 5.0
 [simulator]
@@ -39,8 +42,11 @@ seed = 3
 """
 
 
-def write_config(path: Path, surface: str = "step", height_um: float = 30.0, extra: str = "") -> Path:
-    path.write_text(SMALL_CONFIG.format(surface=surface, height_um=height_um) + extra, encoding="utf-8")
+def write_config(path: Path, surface: str = "step", height_um: float = 30.0, *, stage: str = "",
+                 light: str = "") -> Path:
+    """The small head looking at ``surface``; ``stage``/``light`` add TOML lines to those sections."""
+    path.write_text(SMALL_CONFIG.format(surface=surface, height_um=height_um, stage=stage, light=light),
+                    encoding="utf-8")
     return path
 
 

@@ -9,9 +9,10 @@ from typing import Annotated, AsyncIterator
 from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 
-from api_schemas import (Job, JobPage, JobSpec, JobState, ProcessSpec, ReprocessSpec, ResultFile, ResultList,
-                         ZSweepSpec, z_positions)
+from api_schemas import (MIN_SLICES, Job, JobPage, JobSpec, JobState, ProcessSpec, ReprocessSpec, ResultFile,
+                         ResultList, ZSweepSpec, z_positions)
 from api_schemas.common import error_responses
+from service.acquire import SLICES_FILE, read_slices
 from service.deps import Service, operator, service, viewer
 from service.errors import ApiError
 from service.files import safe_name
@@ -77,8 +78,11 @@ def _check_feasible(svc: Service, spec: ZSweepSpec | ProcessSpec | ReprocessSpec
             raise ApiError(422, f"no Z-sweep job {spec.job!r}", field="job")
         if not JobState(source.state).finished:
             raise ApiError(422, f"job {spec.job} is {source.state}; reprocess it once it has finished", field="job")
-        if not (svc.data.raw(spec.job) / "acquisition.json").exists():
-            raise ApiError(422, f"job {spec.job} has no raw data", field="job")
+        raw = svc.data.raw(spec.job)
+        count = len(read_slices(raw)) if (raw / SLICES_FILE).exists() else 0
+        if count < MIN_SLICES:
+            raise ApiError(422, f"job {spec.job} has {count} raw slice(s); at least {MIN_SLICES} are needed",
+                           field="job")
 
 
 @router.post("", status_code=202, response_model=Job, summary="Submit a job",

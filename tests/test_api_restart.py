@@ -1,0 +1,60 @@
+"""Nothing is lost when the service dies: kill it (SIGKILL) mid-sweep, start it again on the same data directory."""
+
+from __future__ import annotations
+
+import json
+
+import httpx
+import numpy as np
+import tifffile
+
+from service.acquire import read_slices
+from service.client import Client
+from tests.test_api_support import ServerProcess, wait_for, write_config
+
+
+def test_kill_mid_job_then_restart(tmp_path):
+    config = write_config(tmp_path / "head.toml", "step", 30.0)
+    data = tmp_path / "data"
+    first = ServerProcess(data, config).start()
+    try:
+        with Client(first.url, first.key) as client:
+            finished = client.wait(client.submit({"kind": "zsweep", "z_um": [0, 10, 20, 30]}).id)
+            running = client.submit({"kind": "zsweep", "z_um": {"start": 0, "stop": 400, "step": 1}})
+            queued = client.submit({"kind": "zsweep", "z_um": {"start": -4, "stop": 34, "step": 2}})
+            wait_for(lambda: client.job(running.id).progress.done >= 4, 30, "the sweep to acquire")
+    finally:
+        first.kill()
+
+    # On disk, as the crash left it: every frame the record lists is complete and readable.
+    raw = data / "jobs" / running.id / "raw"
+    acquisition = json.loads((raw / "acquisition.json").read_text())
+    assert not acquisition["complete"] and acquisition["job"] == running.id
+    slices = read_slices(raw)
+    assert len(slices) >= 4 and [s["index"] for s in slices] == list(range(len(slices)))
+    for entry in slices:
+        assert tifffile.imread(raw / entry["file"]).shape == (120, 160)
+    assert (data / "jobs" / running.id / "job.json").exists()
+
+    second = ServerProcess(data, config).start()
+    try:
+        # The previous start's key was revoked when this start printed a new one.
+        old = httpx.get(f"{second.url}/api/v1/jobs", headers={"X-API-Key": first.key})
+        assert old.status_code == 401 and "revoked" in old.json()["detail"]
+        with Client(second.url, second.key) as client:
+            interrupted = client.job(running.id)
+            assert interrupted.state == "interrupted"
+            assert "raw data gathered so far is kept" in interrupted.error
+            assert interrupted.progress.done >= 4 and interrupted.finished_at is not None
+            assert client.job(finished.id).state == "succeeded"
+            assert {r.name for r in client.results(finished.id).items} >= {"depth.tiff", "report.json"}
+            # The job that was waiting runs now.
+            assert client.wait(queued.id).state == "succeeded"
+            # The interrupted sweep's raw data can still be processed.
+            again = client.wait(client.submit({"kind": "reprocess", "job": running.id}).id)
+            assert again.state == "succeeded", again.error
+            depth = tifffile.imread(client.download(again.id, "depth.tiff", tmp_path / "depth.tiff"))
+            assert depth.shape == (120, 160) and np.isfinite(depth).any()
+            assert client.jobs(limit=200).total == 4
+    finally:
+        second.stop()
