@@ -36,8 +36,9 @@ class CameraConfig(_Section):
     backend: Literal["genicam", "simulated"] = "simulated"
     cti: str | None = Field(None, description="Path of the vendor's GenTL producer (.cti); genicam backend only.")
     device: str = Field("0", description="Serial number, device id, or index in the producer's device list.")
-    exposure_us: float = Field(2000.0, gt=0)
-    gain_db: float = Field(0.0, ge=0)
+    # None leaves the camera as it is: some cameras (and the viky test producer) have no ExposureTime or Gain.
+    exposure_us: float | None = Field(None, gt=0, description="Applied at connection; None keeps the camera's.")
+    gain_db: float | None = Field(None, ge=0, description="Applied at connection; None keeps the camera's.")
     pixel_format: Literal["Mono8", "Mono10", "Mono12", "Mono16"] = "Mono8"
     timeout_s: float = Field(5.0, gt=0, description="Longest wait for one frame.")
 

@@ -105,10 +105,14 @@ class Instrument:
         self.stage.open()
         self.light.open()
         self.camera.open()
-        cam = self.config.camera
-        self.camera.configure(exposure_us=cam.exposure_us, gain_db=cam.gain_db, pixel_format=cam.pixel_format)
+        self.apply_camera_config()
         if self.config.stage.velocity_um_s is not None:
             self.stage.set_velocity_um_s(self.config.stage.velocity_um_s)
+
+    def apply_camera_config(self) -> None:
+        """Apply the configured exposure, gain and pixel format (settings left ``None`` stay as the camera has them)."""
+        cam = self.config.camera
+        self.camera.configure(exposure_us=cam.exposure_us, gain_db=cam.gain_db, pixel_format=cam.pixel_format)
 
     def close(self) -> None:
         """Leave the hardware safe (light off, stage stopped) and disconnect; best effort on every device."""

@@ -120,3 +120,17 @@ def test_grab_writes_tiff_frames_and_metadata(tmp_path):
     assert image.dtype.name == "uint8" and image.shape == (meta["frames"][0]["height"], meta["frames"][0]["width"])
     assert meta["frames"][0]["exposure_us"] > 0
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp files left behind
+
+
+def test_grab_through_a_real_gentl_producer(tmp_path):
+    from drivers.camera.genicam import bundled_cti
+
+    config = tmp_path / "viky.toml"
+    config.write_text(f'[camera]\nbackend = "genicam"\ncti = "{bundled_cti()}"\ndevice = "VikyTL_DEV_green"\n')
+    out = tmp_path / "frames"
+    result = omm3d("devices", "--config", str(config), "grab", "2", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    meta = json.loads((out / "frames.json").read_text())  # strict JSON: viky's missing exposure is null, not NaN
+    assert meta["camera"]["device_id"] == "VikyTL_DEV_green"
+    assert meta["frames"][0]["exposure_us"] is None
+    assert tifffile.imread(out / "frame_0001.tiff").dtype.name == "uint8"

@@ -141,8 +141,10 @@ class Camera(abc.ABC):
     def is_acquiring(self) -> bool: ...
 
     @abc.abstractmethod
-    def grab(self, n: int = 1, timeout_s: float = 5.0) -> list[Frame]:
+    def grab(self, n: int = 1, timeout_s: float | None = None) -> list[Frame]:
         """Acquire ``n`` frames (starting acquisition if needed; in software-trigger mode one trigger per frame).
+
+        ``timeout_s`` is the longest wait for one frame; ``None`` uses the camera's configured timeout.
 
         Raises :class:`~drivers.errors.DeviceTimeout` naming how many of the ``n`` frames arrived when a frame does
         not come within ``timeout_s``, and :class:`~drivers.errors.ConnectionLost` when the device is gone.
