@@ -96,8 +96,8 @@ class SimulatedCamera(Camera):
             roi=Roi(0, 0, world.sensor_width, world.sensor_height), trigger="software")
         self._lock = threading.RLock()  # settings and state
         self._grab_lock = threading.Lock()  # one grab at a time
-        self._wake = threading.Event()  # stop() or a fault interrupts waits
-        self._abort = False
+        self._changed = threading.Condition(self._lock)  # stop() or a fault wakes waiting grabs
+        self._stops = 0  # a grab is aborted by any stop() issued after it began
         self._open = False
         self._lost = False
         self._stalled = False
@@ -136,7 +136,6 @@ class SimulatedCamera(Camera):
             self._open = True
             self._lost = False
             self._acquiring = False
-            self._wake.clear()
 
     def close(self) -> None:
         with self._lock:
@@ -164,7 +163,7 @@ class SimulatedCamera(Camera):
             if kind == "disconnect":
                 self._lost = True
                 self._acquiring = False
-                self._wake.set()
+                self._changed.notify_all()
             elif kind == "drop_frames":
                 self._drop += count
             else:
@@ -261,15 +260,12 @@ class SimulatedCamera(Camera):
         with self._lock:
             if not self._open:
                 return
-            self._abort = True
-            self._wake.set()
+            self._stops += 1
+            self._changed.notify_all()
         got = self._grab_lock.acquire(timeout=self.timeout_s)
         try:
             with self._lock:
                 self._acquiring = False
-                self._abort = False
-                if not self._lost:
-                    self._wake.clear()
             if not got:
                 raise DeviceTimeout(f"a running grab did not end within {self.timeout_s} s", device=_DEVICE,
                                     command="stop")
@@ -302,10 +298,11 @@ class SimulatedCamera(Camera):
                 if not self._acquiring:
                     self._start_locked()
                 settings = self._settings
+                stops = self._stops
             frames: list[Frame] = []
             first = True
             while len(frames) < n:
-                frame = self._next_frame(settings, len(frames), n, timeout_s, first)
+                frame = self._next_frame(settings, len(frames), n, timeout_s, first, stops)
                 first = False
                 if frame is not None:
                     frames.append(frame)
@@ -313,7 +310,8 @@ class SimulatedCamera(Camera):
         finally:
             self._grab_lock.release()
 
-    def _next_frame(self, s: CameraSettings, i: int, n: int, timeout_s: float, first: bool) -> Frame | None:
+    def _next_frame(self, s: CameraSettings, i: int, n: int, timeout_s: float, first: bool,
+                    stops: int) -> Frame | None:
         """One exposure and readout; ``None`` when the frame was dropped in free-running mode."""
         now = self.device_time_ns()
         deadline = now + int(timeout_s * 1e9)
@@ -332,7 +330,7 @@ class SimulatedCamera(Camera):
             start = self._free_start_ns + k * period
             frame_id = self._free_base_id + k
         end = start + exposure_ns + readout_ns
-        self._wait_until(min(start + exposure_ns // 2, deadline), i, n)
+        self._wait_until(min(start + exposure_ns // 2, deadline), i, n, stops)
         with self._lock:
             stalled, dropped = self._stalled, self._drop > 0
             if dropped and not stalled:
@@ -340,7 +338,7 @@ class SimulatedCamera(Camera):
         if stalled or end > deadline or (dropped and s.trigger == "software"):
             self._sensor_free_ns = min(end, deadline)
             self._next_id = frame_id + (0 if stalled else 1)
-            self._wait_until(deadline, i, n)
+            self._wait_until(deadline, i, n, stops)
             raise DeviceTimeout(f"{i} of {n} frames arrived; frame {i + 1} did not come within {timeout_s} s",
                                 device=_DEVICE, command="grab")
         z_um = float(self.z_source())
@@ -351,7 +349,7 @@ class SimulatedCamera(Camera):
             return None
         rendered = self.world.render(z_um=z_um, illumination=light, exposure_us=s.exposure_us, gain_db=s.gain_db,
                                      pixel_format=s.pixel_format, roi=s.roi, t_s=(start + exposure_ns // 2) / 1e9)
-        self._wait_until(end, i, n)
+        self._wait_until(end, i, n, stops)
         return Frame(
             image=rendered.image, frame_id=frame_id, timestamp_ns=start, host_time_s=time.time(),
             exposure_us=s.exposure_us, gain_db=s.gain_db, pixel_format=s.pixel_format,
@@ -359,18 +357,17 @@ class SimulatedCamera(Camera):
                    "sim_z_um": z_um, "sim_illumination": light, "sim_offset_px": list(rendered.offset_px)},
         )
 
-    def _wait_until(self, t_ns: int, i: int, n: int) -> None:
-        """Sleep until device time ``t_ns``, woken early (and raising) by stop() or a disconnect."""
-        while True:
-            remaining = t_ns - self.device_time_ns()
-            if remaining > 0:
-                self._wake.wait(remaining / 1e9)
-            with self._lock:
+    def _wait_until(self, t_ns: int, i: int, n: int, stops: int) -> None:
+        """Sleep until device time ``t_ns``, woken early (and raising) by a stop() or a disconnect."""
+        with self._changed:
+            while True:
                 if self._lost:
                     raise ConnectionLost(f"simulated camera disconnected after {i} of {n} frames; call open() to "
                                          "reconnect", device=_DEVICE, command="grab")
-                if self._abort:
+                if self._stops != stops:
                     raise DeviceError(f"grab aborted by stop() after {i} of {n} frames", device=_DEVICE,
                                       command="grab")
-            if self.device_time_ns() >= t_ns:
-                return
+                remaining = t_ns - self.device_time_ns()
+                if remaining <= 0:
+                    return
+                self._changed.wait(remaining / 1e9)
