@@ -28,7 +28,7 @@ _ML_KERNEL = np.array([[-1.0, 2.0, -1.0]], np.float32)
 _SML_KERNEL = np.array([[-1.0, 0.0, 2.0, 0.0, -1.0]], np.float32)
 
 
-def _intensity_scale(dtype: np.dtype) -> float:
+def intensity_scale(dtype: np.dtype) -> float:
     """Factor that maps the dtype's full range to [0, 1] (floats are taken as they are)."""
     if dtype == np.uint8:
         return 1.0 / 255.0
@@ -94,7 +94,7 @@ def focus_measure(image: np.ndarray, measure: str = "tenengrad", window: int = 9
         raise ValueError(f"measure must be one of {MEASURES}, got {measure!r}")
     if measure in ("glv", "tenv") and window < 3:
         raise ValueError(f"measure {measure!r} is a local variance and needs window >= 3, got {window}")
-    scale = _intensity_scale(image.dtype)
+    scale = intensity_scale(image.dtype)
     src = image if image.dtype != np.float64 else image.astype(np.float32)
 
     if measure == "tenengrad":

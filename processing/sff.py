@@ -39,6 +39,12 @@ INTERPOLATIONS = ("gaussian", "quadratic", "none")
 # Focus values are floored here before the logarithm of the Gaussian fit: a perfectly flat, noiseless region has
 # a focus of exactly 0, whose log would turn the fit into inf - inf.
 _TINY = np.float32(1e-20)
+# Regularisation of the coordinate channels of the refinement's guide, in px^2: small against the coordinate
+# variance of any window (>= 2 px^2), so it only keeps windows with one or two valid points from exploding.
+_PLANE_EPS_PX2 = 0.01
+# Depth residual (in Z steps) that the refinement's guided filter regards as noise when it weighs windows by
+# their fit; the results change little between 0.03 and 0.1 steps.
+_RESIDUAL_FLOOR_STEPS = 0.05
 
 
 def check_z(z_um: Any, n_slices: int | None = None) -> np.ndarray:
@@ -237,8 +243,9 @@ class FocusResult:
     depth_um
         (H, W) float32 height in µm (the stage coordinate at which the point is in focus), NaN where invalid.
     confidence
-        (H, W) float32 in [0, 1]: ``1 - mean(F) / max(F)`` of the point's focus curve F. Near 1 for a sharp,
-        isolated peak; near 0 for a flat curve (no texture, nothing in focus).
+        (H, W) float32 in [0, 1]: the peakedness ``1 - mean(F) / max(F)`` of the point's focus curve F, or its
+        average over ``confidence_window`` if that is smaller. Near 1 for a sharp, isolated peak; about 0.3 for
+        the flat, noise-only curve of a textureless point.
     all_in_focus
         (H, W) float32 intensity at the interpolated peak, in the stack's intensity units.
     index
@@ -266,9 +273,9 @@ class FocusResult:
 
 
 _DEFAULTS: dict[str, Any] = dict(
-    measure="tenengrad", window=9, interpolation="gaussian", interp_step=2,
-    confidence_window=15, min_confidence=0.45, refine=True, guided_radius=4, guided_eps=1e-3,
-    outlier_steps=1.0, discontinuity_steps=2.0,
+    measure="tenengrad", window=5, interpolation="gaussian", interp_step=1,
+    confidence_window=15, min_confidence=0.45, refine=True, guided_radius=8, guided_eps=0.05,
+    outlier_steps=1.0, discontinuity_steps=2.5,
 )
 
 
@@ -306,8 +313,8 @@ class FocusAccumulator:
     Parameters
     ----------
     **options
-        The options of :func:`shape_from_focus`. ``edges=True`` additionally tracks the per-pixel peak of the raw
-        (unaggregated) Sobel focus measure and the running mean image, so that
+        The options of :func:`shape_from_focus`. ``edges=True`` additionally tracks the per-pixel peak of the
+        Sobel focus measure averaged over ``edge_window`` pixels, and the running mean image, so that
         :func:`processing.eff.edge_from_focus` can be called on the accumulator: one Z-sweep, dense and edge
         results.
 
@@ -319,9 +326,10 @@ class FocusAccumulator:
     >>> result = acc.result()               # doctest: +SKIP
     """
 
-    def __init__(self, *, edges: bool = False, **options: Any) -> None:
+    def __init__(self, *, edges: bool = False, edge_window: int = 3, **options: Any) -> None:
         self.options = _check_options(options)
         self.edges = bool(edges)
+        self.edge_window = check_window(edge_window, "edge_window")
         self._z: list[float] = []
         self._shape: tuple[int, int] | None = None
         self._dtype: np.dtype | None = None
@@ -367,7 +375,7 @@ class FocusAccumulator:
     def _measure(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Focus of one slice for the dense tracker and, with ``edges``, the raw Sobel energy (thread-safe)."""
         dense = focus_measure(image, self.options["measure"], self.options["window"])
-        return dense, (focus_measure(image, "tenengrad", 1) if self.edges else None)
+        return dense, (focus_measure(image, "tenengrad", self.edge_window) if self.edges else None)
 
     def _fold(self, image: np.ndarray, z: float, scores: tuple[np.ndarray, np.ndarray | None]) -> None:
         if self._shape is None:
@@ -396,9 +404,11 @@ class FocusAccumulator:
         aif = tr.blend(frac)
         with np.errstate(divide="ignore", invalid="ignore"):
             peakness = np.where(tr.best > 0, 1.0 - (tr.total / np.float32(tr.count)) / tr.best, 0.0)
-        # Averaged over a neighbourhood: on a textureless patch the per-pixel ratio fluctuates with the noise and
-        # a few pixels always look peaked; the average stays low, while on texture it stays high.
-        conf = np.clip(box_mean(peakness.astype(np.float32), opts["confidence_window"]), 0.0, 1.0)
+        # On a textureless patch the per-pixel ratio fluctuates with the noise and a few pixels always look
+        # peaked, but their neighbourhood average stays low; next to texture the average is high while the
+        # pixel's own curve, lit only by defocused spill, is flat. The smaller of the two catches both.
+        peakness = peakness.astype(np.float32)
+        conf = np.clip(np.minimum(peakness, box_mean(peakness, opts["confidence_window"])), 0.0, 1.0)
         valid = ok & (conf >= opts["min_confidence"])
         outliers = np.zeros(valid.shape, bool)
         if opts["refine"] and valid.any():
@@ -417,19 +427,26 @@ def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarra
 
     1. Outliers: points more than ``outlier_steps`` Z steps from the 5x5 median of the depth map around them,
        i.e. isolated convex or concave points that break the continuous-surface assumption. Invalid points
-       enter the median with a guided-filter fill from their valid neighbours, so holes do not breed outliers.
+       enter the median as the confidence-weighted mean of their valid neighbours, so holes do not breed
+       outliers.
     2. Discontinuities: where the median-filtered depth jumps by more than ``discontinuity_steps`` Z steps within
        3x3 pixels, the aggregation window saw two heights and its winner may belong to either; points within half
        a window of such a jump are dropped.
-    3. The guided filter ([4]_), guided by the all-in-focus image and weighted by the confidence, smooths the
-       remaining points; dropped points weigh nothing, so they neither pull their neighbours nor cross a step.
+    3. The guided filter ([4]_), weighted by the confidence, smooths the remaining points; dropped points weigh
+       nothing, so they neither pull their neighbours nor cross a step. Its guide has three channels: the
+       all-in-focus image (the seeds' guide, regularised by ``guided_eps``) and the pixel coordinates x and y
+       (regularised by ``_PLANE_EPS_PX2``), so each window's model is a plane plus an intensity term: sloped
+       surfaces are kept sloped, also at the image border, where a grey-guided (or box) filter drags them
+       towards the window mean. Windows are weighed by how well their model fits, so that ridges and valleys
+       are not rounded off (see ``residual_floor`` of :func:`processing.guided.guided_filter`).
 
     Returns the refined depth (NaN where invalid) and the outlier mask.
     """
-    guide = _normalised_guide(aif, dtype)
-    r, eps = opts["guided_radius"], opts["guided_eps"]
-    fill = guided_filter(guide, raw, r, eps, conf * valid)
-    filled = np.where(valid | ~np.isfinite(fill), raw, fill)
+    size = 2 * opts["guided_radius"] + 1
+    weights = conf * valid
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fill = box_mean(np.where(valid, raw, 0.0).astype(np.float32) * weights, size) / box_mean(weights, size)
+    filled = np.where(valid | ~np.isfinite(fill), raw, fill).astype(np.float32)
     med = cv2.medianBlur(filled, 5)
     outliers = np.zeros(valid.shape, bool)
     if opts["outlier_steps"] is not None:
@@ -442,7 +459,11 @@ def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarra
         if half:
             jump = cv2.dilate(jump.view(np.uint8), np.ones((2 * half + 1,) * 2, np.uint8)).view(bool)
         keep &= ~jump
-    smooth = guided_filter(guide, raw, r, eps, conf * keep)
+    yy, xx = np.indices(raw.shape, dtype=np.float32)
+    guide = [_normalised_guide(aif, dtype), xx, yy]
+    eps = [opts["guided_eps"], _PLANE_EPS_PX2, _PLANE_EPS_PX2]
+    smooth = guided_filter(guide, raw, opts["guided_radius"], eps, conf * keep,
+                           residual_floor=(_RESIDUAL_FLOOR_STEPS * dz_um) ** 2)
     return np.where(keep, smooth, np.nan).astype(np.float32), outliers
 
 
@@ -467,24 +488,34 @@ def shape_from_focus(stack: np.ndarray, z_um: Any, **options: Any) -> FocusResul
         Stage heights in µm, strictly monotonic (increasing or decreasing), not necessarily uniform.
     measure : {'tenengrad', 'mlap', 'sml', 'glv', 'tenv'}, default 'tenengrad'
         Focus measure, see :func:`processing.focus.focus_measure`.
-    window : int, default 9
-        Odd side of the box aggregation window in pixels.
+    window : int, default 5
+        Odd side of the box aggregation window in pixels. Larger windows average more noise away but mix the
+        heights of the window's points: on steep flanks and at ridges the refinement recovers more from a small
+        window than a large one can keep.
     interpolation : {'gaussian', 'quadratic', 'none'}, default 'gaussian'
         Sub-step peak model: a parabola through the log (Gaussian, [2]_) or the value (quadratic) of the focus
         at the winning slice and two neighbours; 'none' keeps the winning slice's height.
-    interp_step : {1, 2}, default 2
-        Neighbours at +-1 or +-2 slices for the three-point fit (2 as in Pertuz's toolbox [1]_; falls back to
-        +-1 next to the ends of the sweep).
-    refine : bool, default True
-        Guided filter and outlier removal. With ``refine=False`` the result is the plain textbook pipeline.
-    min_confidence : float in [0, 1), default 0.5
+    interp_step : {1, 2}, default 1
+        Neighbours at +-1 or +-2 slices for the three-point fit (+-2 as in Pertuz's toolbox [1]_, falling back
+        to +-1 next to the ends of the sweep).
+    confidence_window : int, default 15
+        Odd side of the neighbourhood over which the peakedness is averaged for the confidence.
+    min_confidence : float in [0, 1), default 0.45
         Points whose confidence (see :class:`FocusResult`) is below are invalid (NaN).
-    guided_radius : int, default 4
+    refine : bool, default True
+        Outlier and discontinuity removal and the guided filter. ``refine=False`` with ``window=9`` and
+        ``min_confidence=0`` is the plain textbook pipeline.
+    guided_radius : int, default 8
         Guided filter window radius in pixels [4]_.
-    guided_eps : float, default 1e-3
-        Guided filter regularisation, in squared intensity of the all-in-focus image scaled to [0, 1].
+    guided_eps : float, default 0.05
+        Guided filter regularisation of the intensity channel, in squared intensity of the all-in-focus image
+        scaled to [0, 1]; small values let the depth follow intensity edges.
     outlier_steps : float or None, default 1.0
-        Points further than this many (median) Z steps from the filtered surface are removed; None keeps them.
+        Points further than this many (median) Z steps from the 5x5 median of the depth around them are removed
+        as outliers; None keeps them.
+    discontinuity_steps : float or None, default 2.5
+        Where the depth jumps by more than this many Z steps within 3x3 pixels, points within half a focus
+        window of the jump are removed; None keeps them.
 
     Returns
     -------

@@ -1,0 +1,209 @@
+"""Edge from focus: the heights of a sweep's edges, found once on a depth-invariant image (seed 002).
+
+1. Average the stack: every point is in focus in some slice and blurred in the others by the same set of blurs,
+   so the mean image is uniformly (depth-invariantly) smoothed and much less noisy than any slice ([1]_ eq. 6).
+2. Sobel magnitude and direction of the mean image ([1]_ eq. 7), non-maximum suppression along the gradient.
+3. Hysteresis with thresholds relative to the magnitude distribution ([1]_ Sect. 4), see
+   :func:`edge_from_focus` for the exact convention.
+4. At the edge points only, the slice of maximum Sobel focus measure ([1]_ eq. 4-5; here by default averaged
+   over 3x3 pixels, see ``window``) and the vertex of the quadratic through it and its two neighbours
+   ([1]_ Sect. 3.3).
+
+References
+----------
+.. [1] F. Deng, J. Chen, J. Liu, Z. Zhang, J. Deng, K. S. M. Fung, E. Y. Lam, "An edge-from-focus approach to
+       3D inspection and metrology", Proc. SPIE 9405, 94050E (2015).
+.. [2] J. Canny, "A computational approach to edge detection", IEEE TPAMI 8 (1986) 679-698 (non-maximum
+       suppression, hysteresis).
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from processing.focus import check_window, focus_measure
+from processing.sff import FocusAccumulator, check_stack, check_z, locate_peak
+
+_TAN_22_5 = np.float32(np.tan(np.pi / 8))
+
+
+@dataclass
+class EdgeResult:
+    """Result of :func:`edge_from_focus`.
+
+    Attributes
+    ----------
+    edges
+        (H, W) bool edge map (after non-maximum suppression and hysteresis).
+    depth_um
+        (H, W) float32 height at edge points whose focus peak could be located, NaN elsewhere.
+    rows, cols, z_um
+        The 3D edge points: pixel row and column (int) and height in µm (float32) of every edge point with a
+        height, in row-major order.
+    mean_image
+        (H, W) float32 depth-invariant image (the stack's mean, intensity units of the stack).
+    magnitude
+        (H, W) float32 Sobel gradient magnitude of ``mean_image``.
+    thresholds
+        ``(low, high)`` magnitudes used by the hysteresis.
+    options
+        The options used.
+    """
+
+    edges: np.ndarray
+    depth_um: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    z_um: np.ndarray
+    mean_image: np.ndarray
+    magnitude: np.ndarray
+    thresholds: tuple[float, float]
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def points_um(self, px_um: float) -> np.ndarray:
+        """(N, 3) float64 points ``(x, y, z)`` in µm, x = column * px_um, y = row * px_um."""
+        if not (np.isfinite(px_um) and px_um > 0):
+            raise ValueError(f"px_um must be a positive number, got {px_um!r}")
+        return np.column_stack([self.cols * float(px_um), self.rows * float(px_um), self.z_um.astype(np.float64)])
+
+
+def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, upper: float = 0.8,
+                    lower: float = 0.4, window: int | None = None, interpolation: str = "quadratic") -> EdgeResult:
+    """Sparse 3D edges of a focus stack, or of a sweep accumulated with ``FocusAccumulator(edges=True)``.
+
+    Parameters
+    ----------
+    stack : (K, H, W) ndarray of uint8, uint16, float32 or float64, or FocusAccumulator
+        The focus stack, or an accumulator built with ``edges=True`` that has been fed the sweep (then ``z_um``
+        must be None: the accumulator knows its heights). Both give identical results.
+    z_um : (K,) array_like of float
+        Stage heights in µm, strictly monotonic, not necessarily uniform.
+    upper, lower : float in (0, 1), lower < upper
+        Hysteresis thresholds as fractions of the magnitude distribution ([1]_ Sect. 4: 0.8 and 0.4). The
+        convention, exactly: the thresholds are the ``upper`` and ``lower`` quantiles of the gradient magnitude
+        over all pixels of the image except the one-pixel border; a pixel that survives non-maximum
+        suppression is a strong edge if its magnitude is >= the upper quantile (so at most 20 % of the pixels
+        can be seeds), is never an edge if below the lower quantile (the weakest 40 % are non-edges), and
+        in between is an edge if it is 8-connected through such pixels to a strong edge.
+    window : int, default 3 (for an accumulator: its ``edge_window``)
+        Odd side of the box over which the Sobel focus measure is averaged at each edge point. [1]_ uses the
+        point alone (``window=1``); a 3x3 mean halves the height noise of the edge points in our simulations
+        (docs/processing.md) while still measuring each edge where it is.
+    interpolation : {'quadratic', 'gaussian'}, default 'quadratic'
+        Sub-step model of the focus curve at each edge point ([1]_: quadratic through the maximum and its two
+        neighbours).
+
+    Returns
+    -------
+    EdgeResult
+
+    Raises
+    ------
+    ValueError
+        For a bad stack or ``z_um`` (as :func:`processing.sff.shape_from_focus`), thresholds outside (0, 1) or
+        not ordered, an unknown interpolation, or an accumulator without ``edges=True`` or with ``z_um``.
+    """
+    if not (0.0 < lower < upper < 1.0):
+        raise ValueError(f"need 0 < lower < upper < 1, got lower={lower!r}, upper={upper!r}")
+    if interpolation not in ("quadratic", "gaussian"):
+        raise ValueError(f"interpolation must be 'quadratic' or 'gaussian', got {interpolation!r}")
+    if isinstance(stack, FocusAccumulator):
+        if window is not None and window != stack.edge_window:
+            raise ValueError(f"window {window!r} differs from the accumulator's edge_window {stack.edge_window}")
+        window = stack.edge_window
+    window = check_window(3 if window is None else window)
+    options = dict(upper=upper, lower=lower, window=window, interpolation=interpolation)
+
+    if isinstance(stack, FocusAccumulator):
+        if z_um is not None:
+            raise ValueError("z_um must be None for an accumulator: it holds the heights of its slices")
+        acc = stack
+        if not acc.edges:
+            raise ValueError("the accumulator was built without edges=True, so it has no edge focus data")
+        z = acc._checked_z()
+        mean_image = acc._image_sum * np.float32(1.0 / z.size)
+        edges, magnitude, thresholds = _detect_edges(mean_image, upper, lower)
+        flat = np.flatnonzero(edges)
+        tr = acc._edge
+        take = lambda a: a.ravel()[flat]  # noqa: E731
+        depth, _, ok = locate_peak(take(tr.index), take(tr.best), {d: take(v) for d, v in tr.around.items()}, z,
+                                   interpolation)
+    else:
+        check_stack(stack)
+        z = check_z(z_um, stack.shape[0])
+        if stack.dtype.kind == "f" and not np.isfinite(stack).all():
+            raise ValueError("stack contains NaN or infinite values")
+        # Summed slice by slice into float32 exactly as the accumulator does, so both give the same image.
+        total = np.zeros(stack.shape[1:], np.float32)
+        for image in stack:
+            cv2.accumulate(image, total)
+        mean_image = total * np.float32(1.0 / z.size)
+        edges, magnitude, thresholds = _detect_edges(mean_image, upper, lower)
+        flat = np.flatnonzero(edges)
+        # Whole-frame measures (the same calls as the accumulator's, so the values agree to the bit), two slices
+        # at a time: cv2 releases the GIL. Only the edge points are kept: (K, M).
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            energy = np.stack(list(pool.map(lambda im: focus_measure(im, "tenengrad", window).ravel()[flat],
+                                            stack)))
+        index = np.argmax(energy, axis=0)
+        cols = np.arange(flat.size)
+        k_max = z.size - 1
+        around = {-1: energy[np.maximum(index - 1, 0), cols], 1: energy[np.minimum(index + 1, k_max), cols]}
+        depth, _, ok = locate_peak(index, energy[index, cols], around, z, interpolation)
+
+    depth_map = np.full(edges.shape, np.nan, np.float32)
+    depth_map.ravel()[flat] = depth
+    found = flat[ok]
+    rows, cols_ = np.divmod(found, edges.shape[1])
+    return EdgeResult(edges=edges, depth_um=depth_map, rows=rows, cols=cols_, z_um=depth[ok],
+                      mean_image=mean_image, magnitude=magnitude, thresholds=thresholds, options=options)
+
+
+def _detect_edges(image: np.ndarray, upper: float, lower: float) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """Sobel magnitude, non-maximum suppression and quantile hysteresis ([1]_ Sect. 3.2 steps 2-4)."""
+    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy)
+    interior = mag[1:-1, 1:-1]
+    lo, hi = np.quantile(interior, [lower, upper])
+    if not hi > 0:
+        # A flat image: no magnitude anywhere, so no edge; quantiles of zeros would make every pixel one.
+        return np.zeros(image.shape, bool), mag, (float(lo), float(hi))
+    keep = _non_maximum_suppression(mag, gx, gy)
+    weak = keep & (mag >= lo)
+    strong = keep & (mag >= hi)
+    n, labels = cv2.connectedComponents(weak.view(np.uint8), connectivity=8)
+    seeded = np.zeros(n, bool)
+    seeded[labels[strong]] = True
+    seeded[0] = False
+    return seeded[labels], mag, (float(lo), float(hi))
+
+
+def _non_maximum_suppression(mag: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Pixels whose magnitude is a maximum along the gradient direction, quantised to 0/45/90/135 degrees ([2]_).
+
+    Ties keep the pixel on the side of larger index only, so a two-pixel-wide plateau gives a one-pixel edge.
+    The one-pixel border is never an edge: its Sobel values are extrapolated.
+    """
+    ax, ay = np.abs(gx), np.abs(gy)
+    horizontal = ay <= _TAN_22_5 * ax  # gradient along x: compare left and right
+    vertical = ax <= _TAN_22_5 * ay
+    diag = ~(horizontal | vertical)
+    down_right = diag & ((gx > 0) == (gy > 0))  # gradient towards +x+y (rows grow downwards)
+    c = mag[1:-1, 1:-1]
+
+    def is_max(before, after):
+        return (c > before) & (c >= after)
+
+    keep = np.zeros(mag.shape, bool)
+    k = keep[1:-1, 1:-1]
+    k |= horizontal[1:-1, 1:-1] & is_max(mag[1:-1, :-2], mag[1:-1, 2:])
+    k |= vertical[1:-1, 1:-1] & is_max(mag[:-2, 1:-1], mag[2:, 1:-1])
+    k |= down_right[1:-1, 1:-1] & is_max(mag[:-2, :-2], mag[2:, 2:])
+    k |= (diag & ~down_right)[1:-1, 1:-1] & is_max(mag[:-2, 2:], mag[2:, :-2])
+    return keep & (mag > 0)
