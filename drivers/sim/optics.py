@@ -129,31 +129,43 @@ class DefocusRenderer:
             self._cached, self._cached_z = self.render(z), z
         return shift_image(self._cached, *offset_px)
 
-    def level_index(self, z_um: float) -> np.ndarray:
-        """Fractional blur-level index per pixel at stage height ``z_um`` (0 = diffraction limited)."""
-        sigma_px = self.optics.blur_sigma_um(z_um - self._height).astype(np.float32) / np.float32(self.optics.px_um)
-        u = np.log(sigma_px / np.float32(self._sigma0_px)) / np.float32(np.log(LEVEL_RATIO))
-        return np.maximum(u, 0.0, out=u)  # rounding can dip a hair below the diffraction floor
-
     def render(self, z_um: float) -> np.ndarray:
         """(H, W) float32 irradiance at stage height ``z_um``, 1.0 for a white pixel on axis."""
-        u = self.level_index(float(z_um))
-        # Linear interpolation in sigma between the two enclosing levels.
-        lower = np.floor(u).astype(np.int32)
-        sig_lo = self._sigma0_px * LEVEL_RATIO ** lower.astype(np.float32)
-        frac = (self._sigma0_px * LEVEL_RATIO**u - sig_lo) / (sig_lo * (LEVEL_RATIO - 1.0))
-        upper_part = (self._albedo * frac).astype(np.float32)
-        lower_part = self._albedo - upper_part
+        optics = self.optics
+        tan_theta = optics.na / np.sqrt(1.0 - optics.na**2)
+        # sigma_px^2 = sigma_d^2 + (|dz| tan(theta) / 2)^2, all in float32 and in place: this runs per frame.
+        sigma = self._height - np.float32(z_um)
+        np.multiply(sigma, sigma, out=sigma)
+        sigma *= np.float32((tan_theta / 2.0 / optics.px_um) ** 2)
+        sigma += np.float32(self._sigma0_px**2)
+        np.sqrt(sigma, out=sigma)
+        u = np.log(sigma * np.float32(1.0 / self._sigma0_px))
+        u *= np.float32(1.0 / np.log(LEVEL_RATIO))
+        np.maximum(u, 0.0, out=u)  # rounding can dip a hair below the diffraction floor
+        lower = u.astype(np.int16)  # floor, u >= 0
+        n_levels = int(lower.max()) + 2
+        ladder = (self._sigma0_px * LEVEL_RATIO ** np.arange(n_levels)).astype(np.float32)
+        # Linear interpolation in sigma between the two enclosing levels of the ladder.
+        frac = sigma / ladder[lower]
+        frac -= np.float32(1.0)
+        frac *= np.float32(1.0 / (LEVEL_RATIO - 1.0))
+        upper_part = (self._albedo * frac).ravel()
+        lower_part = self._albedo.ravel() - upper_part
+        # Pixels grouped by level (a radix sort of small integers), so building each layer touches only its pixels.
+        order = np.argsort(lower.ravel(), kind="stable")
+        bounds = np.searchsorted(lower.ravel()[order], np.arange(n_levels + 1))
         out = np.zeros_like(self._albedo)
-        lo_min, lo_max = int(lower.min()), int(lower.max())
-        for level in range(lo_min, lo_max + 2):
-            layer = np.zeros_like(self._albedo)
-            if level <= lo_max:
-                np.copyto(layer, lower_part, where=lower == level)
-            if level - 1 >= lo_min:
-                np.add(layer, upper_part, out=layer, where=lower == level - 1)
-            sigma = self._sigma0_px * LEVEL_RATIO**level
-            out += gaussian_blur(layer, sigma)
+        layer = np.zeros(self._albedo.size, np.float32)
+        for level in range(int(lower.min()), n_levels):
+            here = order[bounds[level]:bounds[level + 1]]
+            below = order[bounds[level - 1]:bounds[level]] if level > 0 else order[:0]
+            if here.size == 0 and below.size == 0:
+                continue
+            layer[here] = lower_part[here]
+            layer[below] = upper_part[below]
+            out += gaussian_blur(layer.reshape(self._albedo.shape), float(ladder[level]))
+            layer[here] = 0.0
+            layer[below] = 0.0
         if self._gain is not None:
             out *= self._gain
         return out
