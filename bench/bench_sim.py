@@ -57,11 +57,8 @@ def bench_slices(repeats: int) -> list[tuple[str, float]]:
         ("spherical cap 100 µm", surfaces.spherical_cap(shape, optics.px_um, radius_um=300.0, height_um=100.0)),
         ("ball and wire 120 µm", surfaces.ball_and_wire(shape, optics.px_um)),
     ):
-        renderer = optics.renderer(surface)
-        z_sweep = iter(np.tile(np.arange(0.0, 105.0, 3.0), 1000))
-        t = iter(np.arange(0.0, 1e4, 0.05))
-
-        def one_slice() -> None:
+        def one_slice(renderer=optics.renderer(surface), z_sweep=iter(np.tile(np.arange(0.0, 105.0, 3.0), 1000)),
+                      t=iter(np.arange(0.0, 1e4, 0.05))) -> None:
             irradiance = renderer.render(next(z_sweep))
             sensor.expose(shift_image(irradiance, *vibration.offsets_px(next(t))), rng)
 

@@ -6,8 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.sim import (DefocusRenderer, MicroscopeOptics, SensorModel, Vibration, VibrationSpectrum,
-                         render_focus_stack, surfaces)
+from drivers.sim import (
+    DefocusRenderer,
+    MicroscopeOptics,
+    SensorModel,
+    Vibration,
+    VibrationSpectrum,
+    render_focus_stack,
+    surfaces,
+)
 
 OPTICS = MicroscopeOptics()  # NA 0.28, 5x, 3.45 µm pixels -> 0.69 µm/px
 PX = OPTICS.px_um
@@ -181,7 +188,7 @@ def test_surfaces_have_exact_heights():
     bw = surfaces.ball_and_wire((200, 400), 1.0, loop_height_um=100.0, pad_height_um=5.0)
     assert 95.0 < bw.height_um.max() < 125.0  # the loop's top: wire radius above its centre line
     # Beside the wire (radius 10 µm) the ball (radius 30 µm, 20 µm high, centre x = 0.2 * 399 µm) shows.
-    bx = int(round(0.2 * 399))
+    bx = round(0.2 * 399)
     assert bw.height_um[100 + 15, bx] == pytest.approx(5.0 + 20.0 * np.sqrt(1 - (15 / 30) ** 2), rel=0.02)
     assert bw.height_um[100, bx] == pytest.approx(5.0 + 20.0 + 10.0, rel=0.02)  # wire leaves the ball top
 

@@ -86,7 +86,8 @@ def test_instrument_from_default_config_grabs_the_simulated_head():
         instrument.stage.move_to(target)
         instrument.stage.wait_on_target(timeout_s=30.0)
         frame = instrument.camera.grab(1)[0]
-        assert frame.image.shape == (64, 96) and frame.extra["sim_z_um"] == pytest.approx(target, abs=0.1)  # servo jitter: nm
+        # The stage reports its servo jitter (nm), the camera the height it saw.
+        assert frame.image.shape == (64, 96) and frame.extra["sim_z_um"] == pytest.approx(target, abs=0.1)
         assert frame.image.mean() > 20  # lit
         instrument.light.off()
         time.sleep(0.02)  # the LED falls with a 1 ms time constant

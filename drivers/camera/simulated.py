@@ -26,9 +26,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Callable
-
-import numpy as np
+from collections.abc import Callable
 
 from drivers.camera.base import PIXEL_FORMATS, Camera, CameraInfo, CameraSettings, Frame, Roi, TriggerMode
 from drivers.errors import ConnectionLost, DeviceError, DeviceTimeout, NotConnected

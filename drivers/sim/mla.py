@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from drivers.sim._validate import check_na, check_positive
 from drivers.sim.optics import Z_REUSE_UM, DefocusRenderer, MicroscopeOptics
 from drivers.sim.surfaces import Surface
 
@@ -81,12 +82,9 @@ class MlaOptics:
     fill_factor: float = 0.95
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.na < 1.0:
-            raise ValueError(f"na must be in (0, 1), got {self.na!r}")
+        check_na(self.na)
         for name in ("magnification", "sensor_pixel_um", "wavelength_um", "pitch_um", "focal_length_um"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+            check_positive(name, getattr(self, name))
         if not (np.isfinite(self.image_distance_um) and self.image_distance_um > self.focal_length_um):
             raise ValueError(f"image_distance_um must exceed focal_length_um ({self.focal_length_um}) for the "
                              f"lenslets to focus it, got {self.image_distance_um!r}")

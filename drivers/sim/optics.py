@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.sim._validate import check_na, check_positive
 from drivers.sim.filters import gaussian_blur, shift_image
 from drivers.sim.surfaces import Surface
 
@@ -61,12 +62,9 @@ class MicroscopeOptics:
     vignetting: float = 0.0
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.na < 1.0:
-            raise ValueError(f"na must be in (0, 1), got {self.na!r}")
+        check_na(self.na)
         for name in ("magnification", "sensor_pixel_um", "wavelength_um"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+            check_positive(name, getattr(self, name))
         if not 0.0 <= self.vignetting < 1.0:
             raise ValueError(f"vignetting must be in [0, 1), got {self.vignetting!r}")
 

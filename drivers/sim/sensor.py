@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.sim._validate import check_positive
+
 BIT_DEPTHS = (8, 10, 12, 16)
 
 
@@ -48,9 +50,7 @@ class SensorModel:
 
     def __post_init__(self) -> None:
         for name in ("full_well_e", "exposure_us", "flux_e_per_us"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+            check_positive(name, getattr(self, name))
         if not (np.isfinite(self.read_noise_e) and self.read_noise_e >= 0):
             raise ValueError(f"read_noise_e must be >= 0, got {self.read_noise_e!r}")
         if self.bit_depth not in BIT_DEPTHS:

@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drivers.sim._validate import check_positive
 from drivers.sim.filters import gaussian_blur
 
 TEXTURES = ("procedural", "image", "none")
@@ -68,13 +69,6 @@ def _check_shape(shape: tuple[int, int]) -> tuple[int, int]:
     return h, w
 
 
-def _check_positive(name: str, value: float) -> float:
-    value = float(value)
-    if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return value
-
-
 def _grid_um(shape: tuple[int, int], px_um: float) -> tuple[np.ndarray, np.ndarray]:
     """x as a (1, W) row and y as an (H, 1) column: broadcasting builds full maps only where needed."""
     h, w = shape
@@ -88,7 +82,7 @@ def procedural_texture(shape: tuple[int, int], px_um: float, *, scale_um: float 
     the pattern is not aliased by the sensor grid.
     """
     h, w = _check_shape(shape)
-    _check_positive("texture_scale_um", scale_um)
+    check_positive("texture_scale_um", scale_um)
     rng = np.random.default_rng(seed)
     sigma0_px = max(scale_um / px_um, 1.5) / 2.0
     out = np.zeros((h, w), np.float32)
@@ -191,7 +185,7 @@ def step(
 ) -> Surface:
     """A straight step: ``base_um`` left of ``edge_x_um`` (default: image centre), ``base_um + height_um`` right."""
     shape = _check_shape(shape)
-    px_um = _check_positive("px_um", px_um)
+    px_um = check_positive("px_um", px_um)
     x, _ = _grid_um(shape, px_um)
     edge = (shape[1] - 1) * px_um / 2.0 if edge_x_um is None else float(edge_x_um)
     height = np.where(x >= edge, base_um + float(height_um), base_um)
@@ -212,9 +206,9 @@ def spherical_cap(
     The cap's base radius is ``sqrt(h (2R - h))``; ``center_um`` is its (x, y) centre (default: image centre).
     """
     shape = _check_shape(shape)
-    px_um = _check_positive("px_um", px_um)
-    r_sphere = _check_positive("radius_um", radius_um)
-    cap = _check_positive("height_um", height_um)
+    px_um = check_positive("px_um", px_um)
+    r_sphere = check_positive("radius_um", radius_um)
+    cap = check_positive("height_um", height_um)
     if cap > r_sphere:
         raise ValueError(f"height_um ({cap}) must not exceed radius_um ({r_sphere}) for a spherical cap")
     x, y = _grid_um(shape, px_um)
@@ -240,9 +234,9 @@ def truncated_pyramids(
     ``top_frac * pitch_um``, flat top at ``height_um``.
     """
     shape = _check_shape(shape)
-    px_um = _check_positive("px_um", px_um)
-    pitch = _check_positive("pitch_um", pitch_um)
-    top = _check_positive("height_um", height_um)
+    px_um = check_positive("px_um", px_um)
+    pitch = check_positive("pitch_um", pitch_um)
+    top = check_positive("height_um", height_um)
     if not 0.0 < top_frac < base_frac <= 1.0:
         raise ValueError(f"need 0 < top_frac < base_frac <= 1, got top_frac={top_frac}, base_frac={base_frac}")
     x, y = _grid_um(shape, px_um)
@@ -269,9 +263,9 @@ def v_grooves(
     Each period of ``pitch_um`` is a flat land (``land_frac`` of the pitch) and a symmetric V.
     """
     shape = _check_shape(shape)
-    px_um = _check_positive("px_um", px_um)
-    pitch = _check_positive("pitch_um", pitch_um)
-    depth = _check_positive("depth_um", depth_um)
+    px_um = check_positive("px_um", px_um)
+    pitch = check_positive("pitch_um", pitch_um)
+    depth = check_positive("depth_um", depth_um)
     if not 0.0 <= land_frac < 1.0:
         raise ValueError(f"land_frac must be in [0, 1), got {land_frac!r}")
     x, _ = _grid_um(shape, px_um)
@@ -292,7 +286,7 @@ def tilted_plane(
 ) -> Surface:
     """A plane ``offset_um + slope_x * x + slope_y * y`` (slopes in µm per µm, x and y from the top-left pixel)."""
     shape = _check_shape(shape)
-    px_um = _check_positive("px_um", px_um)
+    px_um = check_positive("px_um", px_um)
     x, y = _grid_um(shape, px_um)
     height = float(offset_um) + float(slope_x) * x + float(slope_y) * y
     return _surface(height, shape, px_um, "tilted_plane", texture_options)
@@ -317,10 +311,10 @@ def ball_and_wire(
     and comes down to the stitch at 85 % of the width. The height map is the top of whatever is highest.
     """
     shape = _check_shape(shape)
-    px_um = _check_positive("px_um", px_um)
+    px_um = check_positive("px_um", px_um)
     for name, value in (("ball_diameter_um", ball_diameter_um), ("ball_height_um", ball_height_um),
                         ("wire_diameter_um", wire_diameter_um), ("loop_height_um", loop_height_um)):
-        _check_positive(name, value)
+        check_positive(name, value)
     if pad_height_um < 0:
         raise ValueError(f"pad_height_um must be >= 0, got {pad_height_um!r}")
     h, w = shape
@@ -355,7 +349,7 @@ def ball_and_wire(
 
 def from_file(path: str | Path, px_um: float, **texture_options) -> Surface:
     """A height map read from a ``.npy`` or ``.tif``/``.tiff`` file (2-D, heights in µm)."""
-    px_um = _check_positive("px_um", px_um)
+    px_um = check_positive("px_um", px_um)
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".npy":

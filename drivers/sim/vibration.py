@@ -14,8 +14,8 @@ factor ``q`` over a 5 % white floor: a spindle or structural mode), or a callabl
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
