@@ -39,7 +39,8 @@ from drivers.sim.optics import Z_REUSE_UM, DefocusRenderer, MicroscopeOptics
 from drivers.sim.surfaces import Surface
 
 PACKINGS = ("rectangular", "hexagonal")
-_RAY_ITERATIONS = 4
+# Fixed-point iterations of the ray cast; each shrinks the error by |t grad H| (~0.1 on 60° flanks at the defaults).
+_RAY_ITERATIONS = 3
 _EDGE_PX = 1.5  # soft edge of an EI's pupil image
 
 
@@ -120,9 +121,10 @@ class MlaOptics:
         a_point = self.image_distance_um - self.magnification**2 * np.asarray(defocus_um, dtype=np.float64)
         return self.gap_um * self.pitch_um / (a_point * self.sensor_pixel_um)
 
-    def lenslet_view_optics(self) -> MicroscopeOptics:
-        """The microscope model of what one lenslet's narrow cone resolves, on the same object grid."""
-        return MicroscopeOptics(na=min(self.lenslet_na, self.na), magnification=self.magnification,
+    def lenslet_view_optics(self, reduction: int = 1) -> MicroscopeOptics:
+        """The microscope model of what one lenslet's narrow cone resolves, on the object grid coarsened by
+        ``reduction``."""
+        return MicroscopeOptics(na=min(self.lenslet_na, self.na), magnification=self.magnification / reduction,
                                 sensor_pixel_um=self.sensor_pixel_um, wavelength_um=self.wavelength_um)
 
     def renderer(self, surface: Surface) -> "MlaRenderer":
@@ -169,7 +171,12 @@ class MlaRenderer:
         h, w = surface.shape
         self.shape = (h, w)
         self._height = surface.height_um.astype(np.float32)
-        self._view = DefocusRenderer(surface, optics.lenslet_view_optics())
+        # The lenslet view is blurred by several object pixels (diffraction of the small lenslet aperture), so it
+        # is rendered on a grid coarsened by a power of two that keeps >= 2.5 px of blur, and sampled from there.
+        view = optics.lenslet_view_optics()
+        sigma_px = view.diffraction_sigma_um / optics.px_um
+        self._reduction = 2 ** max(0, int(np.floor(np.log2(sigma_px / 2.5))))
+        self._view = DefocusRenderer(_coarsen(surface, self._reduction), optics.lenslet_view_optics(self._reduction))
         self._cached_z: float | None = None
         self._cached: np.ndarray | None = None
 
@@ -213,10 +220,33 @@ class MlaRenderer:
             hit = cv2.remap(self._height, x0 - self._tx * dz, y0 - self._ty * dz, cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_REFLECT101)
         dz = hit - zf
-        seen = cv2.remap(self._cached, x0 - self._tx * dz, y0 - self._ty * dz, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REFLECT101)
+        # Fine object pixel X sits at (X - (k - 1) / 2) / k on the k-times coarser grid (area-averaged cells).
+        k = np.float32(self._reduction)
+        half = (k - np.float32(1.0)) / np.float32(2.0)
+        map_x = x0 - self._tx * dz
+        map_x -= half
+        map_x /= k
+        map_y = y0 - self._ty * dz
+        map_y -= half
+        map_y /= k
+        seen = cv2.remap(self._cached, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
         self.last_hit_um = hit
         return seen * self._pupil
+
+
+def _coarsen(surface: Surface, k: int) -> Surface:
+    """Area average of a surface over k x k cells (padded by reflection to a multiple of k)."""
+    if k == 1:
+        return surface
+    h, w = surface.shape
+
+    def reduce(a: np.ndarray) -> np.ndarray:
+        a = cv2.copyMakeBorder(np.ascontiguousarray(a, dtype=np.float32), 0, (-h) % k, 0, (-w) % k,
+                               cv2.BORDER_REFLECT101)
+        return cv2.resize(a, (a.shape[1] // k, a.shape[0] // k), interpolation=cv2.INTER_AREA)
+
+    return Surface(height_um=reduce(surface.height_um).astype(np.float64), albedo=reduce(surface.albedo),
+                   px_um=surface.px_um * k, textured=reduce(surface.textured) > 0.5, name=surface.name)
 
 
 def _assign_lenslets(x: np.ndarray, y: np.ndarray, optics: MlaOptics, shape: tuple[int, int]):
