@@ -102,31 +102,36 @@ class StepHeight(Model):
 
 
 class ProcessingOptions(Model):
-    """How the stack becomes depth. The defaults are the seeds' pipeline."""
+    """How the stack becomes depth. Unset options take the defaults of :mod:`processing` (docs/processing.md:
+    the seeds' pipeline); ``report.json`` records the values used."""
 
-    focus_measure: Literal["tenengrad", "mlap", "sml", "glv", "tenv"] = Field(
-        "tenengrad", description="Per-pixel sharpness: Tenengrad (Sobel), modified Laplacian, sum-modified "
-                                 "Laplacian, gray-level variance, Tenengrad variance.")
-    window_px: int = Field(9, ge=1, le=63, description="Side of the box that aggregates the focus measure, px; odd.")
-    interpolation: Literal["gaussian", "quadratic", "none"] = Field(
-        "gaussian", description="Sub-step interpolation of the focus-curve peak.")
-    refine: bool = Field(True, description="Guided-filter refinement and outlier removal (seeds 000/001).")
-    min_confidence: float = Field(0.5, ge=0, lt=1, description="Points with a flatter focus curve are invalid.")
-    eff_high: float = Field(0.8, gt=0, le=1, description="Edge from focus: upper hysteresis threshold, fraction.")
-    eff_low: float = Field(0.4, gt=0, le=1, description="Edge from focus: lower hysteresis threshold, fraction.")
+    focus_measure: Literal["tenengrad", "mlap", "sml", "glv", "tenv"] | None = Field(
+        None, description="Per-pixel sharpness: Tenengrad (Sobel), modified Laplacian, sum-modified Laplacian, "
+                          "gray-level variance, Tenengrad variance.")
+    window_px: int | None = Field(None, ge=1, le=63, description="Side of the box aggregating the focus measure, "
+                                                                 "px; odd.")
+    interpolation: Literal["gaussian", "quadratic", "none"] | None = Field(
+        None, description="Sub-step interpolation of the focus-curve peak.")
+    refine: bool | None = Field(None, description="Guided-filter refinement and outlier removal (seeds 000/001).")
+    min_confidence: float | None = Field(None, ge=0, lt=1, description="Points whose focus curve is flatter are "
+                                                                       "invalid; 0..1.")
+    eff_upper: float | None = Field(None, gt=0, lt=1, description="Edge from focus: upper hysteresis threshold, "
+                                                                  "a quantile of the gradient magnitude (0.8).")
+    eff_lower: float | None = Field(None, gt=0, lt=1, description="Edge from focus: lower hysteresis threshold, "
+                                                                  "a quantile of the gradient magnitude (0.4).")
     step_height: StepHeight | None = Field(None, description="Also report a step height between two regions.")
 
     @field_validator("window_px")
     @classmethod
-    def _odd(cls, value: int) -> int:
-        if value % 2 == 0:
+    def _odd(cls, value: int | None) -> int | None:
+        if value is not None and value % 2 == 0:
             raise ValueError(f"must be odd, got {value}")
         return value
 
     @model_validator(mode="after")
     def _thresholds_ordered(self) -> "ProcessingOptions":
-        if self.eff_low > self.eff_high:
-            raise ValueError(f"eff_low ({self.eff_low}) must not exceed eff_high ({self.eff_high})")
+        if self.eff_lower is not None and self.eff_upper is not None and self.eff_lower >= self.eff_upper:
+            raise ValueError(f"eff_lower ({self.eff_lower}) must be below eff_upper ({self.eff_upper})")
         return self
 
 
@@ -181,7 +186,7 @@ class ReprocessSpec(_SpecBase):
     job: str = Field(description="Id of the job whose raw data is processed.")
 
     model_config = {"json_schema_extra": {"examples": [
-        {"kind": "reprocess", "job": "j_000042_5d1c", "outputs": ["eff"], "processing": {"window_px": 5}},
+        {"kind": "reprocess", "job": "j_5d1c0a9e3b21", "outputs": ["eff"], "processing": {"window_px": 7}},
     ]}}
 
 

@@ -2,8 +2,8 @@
 
 :class:`Pipeline` wraps :class:`processing.sff.FocusAccumulator` (which also serves edge from focus), so a Z-sweep
 is processed while the stage moves and only the last steps (interpolation, refinement, export) remain after the
-last frame. Result files are written under temporary names and renamed, and each one's size and SHA-256 are
-recorded for the results listing.
+last frame. Each result file's size and SHA-256 are recorded for the results listing; :mod:`processing.export`
+writes every file to a temporary name and renames it, so a crash never leaves a half file under a final name.
 """
 
 from __future__ import annotations
@@ -18,19 +18,22 @@ import numpy as np
 from api_schemas import ProcessingOptions, Region
 from drivers.errors import DeviceError
 from drivers.instrument import Instrument
+from processing import export
+from processing.eff import edge_from_focus
 from processing.sff import FocusAccumulator, FocusResult
-from service.files import atomic_path, sha256_of, write_json
+from service.files import sha256_of, write_json
 from service.store import JobRecord, ResultRecord
 from service.versions import versions
 
-# API option name -> processing.sff option name.
+# API option name -> processing option name; unset API options are not passed, so processing's defaults apply.
 _SFF_OPTIONS = {"focus_measure": "measure", "window_px": "window", "interpolation": "interpolation",
                 "refine": "refine", "min_confidence": "min_confidence"}
+_EFF_OPTIONS = {"eff_upper": "upper", "eff_lower": "lower"}
 _MEDIA_TYPES = {".tiff": "image/tiff", ".png": "image/png", ".ply": "application/x-ply", ".json": "application/json"}
 
 
-def sff_options(options: ProcessingOptions) -> dict:
-    return {name: getattr(options, field) for field, name in _SFF_OPTIONS.items()}
+def _options(options: ProcessingOptions, names: dict[str, str]) -> dict:
+    return {name: getattr(options, field) for field, name in names.items() if getattr(options, field) is not None}
 
 
 def run_info(job: JobRecord, px_um: float, instrument: Instrument) -> dict:
@@ -78,7 +81,7 @@ class Pipeline:
         self.px_um = px_um
         self.results_dir = results_dir
         self.info = info
-        self._accumulator = FocusAccumulator(edges="eff" in self.outputs, **sff_options(options))
+        self._accumulator = FocusAccumulator(edges="eff" in self.outputs, **_options(options, _SFF_OPTIONS))
         self._processing_s = 0.0
         self._first_slice_at: float | None = None
 
@@ -124,10 +127,32 @@ class Pipeline:
                             sha256=sha256_of(path), description=description)
 
     def _write_dense(self, dense: FocusResult) -> list[tuple[str, str]]:
-        raise NotImplementedError
+        out = self.results_dir
+        out.mkdir(parents=True, exist_ok=True)
+        export.write_tiff(out / "depth.tiff", dense.depth_um, unit="um")
+        export.write_tiff(out / "confidence.tiff", dense.confidence)
+        export.write_png(out / "all_in_focus.png", dense.all_in_focus)
+        files = [("depth.tiff", "Height map, float32 µm, NaN where invalid."),
+                 ("confidence.tiff", "Confidence of every point, float32 0..1."),
+                 ("all_in_focus.png", "All-in-focus image.")]
+        if dense.valid.any():
+            export.write_depth_png(out / "depth.png", dense.depth_um, self.px_um)
+            points, intensity = export.depth_to_points(dense.depth_um, self.px_um, dense.all_in_focus)
+            export.write_ply(out / "points.ply", points, intensity)
+            files += [("depth.png", "False-colour height map with colour bar (µm) and scale bar."),
+                      ("points.ply", "Point cloud of the valid points: x, y, z in µm, intensity; binary PLY.")]
+        return files
 
     def _write_edges(self) -> tuple[dict, list[tuple[str, str]]]:
-        raise NotImplementedError
+        edges = edge_from_focus(self._accumulator, **_options(self.options, _EFF_OPTIONS))
+        summary = {"edge_points": int(edges.z_um.size), "thresholds": [float(t) for t in edges.thresholds],
+                   "options": dict(edges.options)}
+        if edges.z_um.size == 0:
+            return summary, []
+        self.results_dir.mkdir(parents=True, exist_ok=True)
+        intensity = edges.mean_image[edges.rows, edges.cols]
+        export.write_ply(self.results_dir / "edges.ply", edges.points_um(self.px_um), intensity)
+        return summary, [("edges.ply", "Edge points (edge from focus): x, y, z in µm, intensity; binary PLY.")]
 
 
 def _dense_summary(dense: FocusResult) -> dict:

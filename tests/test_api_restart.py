@@ -10,6 +10,7 @@ import tifffile
 
 from service.acquire import read_slices
 from service.client import Client
+from service.store import Store
 from tests.test_api_support import ServerProcess, wait_for, write_config
 
 
@@ -20,9 +21,10 @@ def test_kill_mid_job_then_restart(tmp_path):
     try:
         with Client(first.url, first.key) as client:
             finished = client.wait(client.submit({"kind": "zsweep", "z_um": [0, 10, 20, 30]}).id)
-            running = client.submit({"kind": "zsweep", "z_um": {"start": 0, "stop": 400, "step": 1}})
+            running = client.submit({"kind": "zsweep", "z_um": {"start": -12, "stop": 400, "step": 2}})
             queued = client.submit({"kind": "zsweep", "z_um": {"start": -4, "stop": 34, "step": 2}})
-            wait_for(lambda: client.job(running.id).progress.done >= 4, 30, "the sweep to acquire")
+            # Well past the base level of the step (0 µm), so the frames kept measure it.
+            wait_for(lambda: client.job(running.id).progress.done >= 18, 30, "the sweep to acquire")
     finally:
         first.kill()
 
@@ -31,7 +33,7 @@ def test_kill_mid_job_then_restart(tmp_path):
     acquisition = json.loads((raw / "acquisition.json").read_text())
     assert not acquisition["complete"] and acquisition["job"] == running.id
     slices = read_slices(raw)
-    assert len(slices) >= 4 and [s["index"] for s in slices] == list(range(len(slices)))
+    assert len(slices) >= 18 and [s["index"] for s in slices] == list(range(len(slices)))
     for entry in slices:
         assert tifffile.imread(raw / entry["file"]).shape == (120, 160)
     assert (data / "jobs" / running.id / "job.json").exists()
@@ -45,7 +47,7 @@ def test_kill_mid_job_then_restart(tmp_path):
             interrupted = client.job(running.id)
             assert interrupted.state == "interrupted"
             assert "raw data gathered so far is kept" in interrupted.error
-            assert interrupted.progress.done >= 4 and interrupted.finished_at is not None
+            assert interrupted.progress.done >= 18 and interrupted.finished_at is not None
             assert client.job(finished.id).state == "succeeded"
             assert {r.name for r in client.results(finished.id).items} >= {"depth.tiff", "report.json"}
             # The job that was waiting runs now.
@@ -54,7 +56,18 @@ def test_kill_mid_job_then_restart(tmp_path):
             again = client.wait(client.submit({"kind": "reprocess", "job": running.id}).id)
             assert again.state == "succeeded", again.error
             depth = tifffile.imread(client.download(again.id, "depth.tiff", tmp_path / "depth.tiff"))
-            assert depth.shape == (120, 160) and np.isfinite(depth).any()
+            base = depth[:, :70]  # the step's lower level, at 0 µm
+            assert depth.shape == (120, 160) and np.isfinite(base).mean() > 0.6
+            assert abs(np.nanmedian(base)) < 0.5
             assert client.jobs(limit=200).total == 4
+            # A regular stop (SIGTERM, as systemd sends) interrupts the running job at once, not at the next start.
+            last = client.submit({"kind": "zsweep", "z_um": {"start": 0, "stop": 400, "step": 1}})
+            wait_for(lambda: client.job(last.id).progress.done >= 2, 30, "the last sweep to acquire")
     finally:
         second.stop()
+    # uvicorn re-raises SIGTERM after its graceful shutdown, so the exit status is the signal's.
+    assert second.proc.returncode in (0, -15), second.log()
+    store = Store(data)
+    record = store.job(last.id)
+    store.close()
+    assert record.state == "interrupted" and record.error.startswith("the service was stopped while the job was")
