@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from processing.focus import check_window, focus_measure
-from processing.sff import FocusAccumulator, check_stack, check_z, locate_peak
+from processing.sff import FocusAccumulator, _PeakTracker, check_stack, check_z, locate_peak
 
 _TAN_22_5 = np.float32(np.tan(np.pi / 8))
 
@@ -126,7 +126,7 @@ def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, u
         if not acc.edges:
             raise ValueError("the accumulator was built without edges=True, so it has no edge focus data")
         z = acc._checked_z()
-        mean_image = acc._image_sum * np.float32(1.0 / z.size)
+        mean_image = (acc._image_sum * (1.0 / z.size)).astype(np.float32)
         edges, magnitude, thresholds = _detect_edges(mean_image, upper, lower)
         flat = np.flatnonzero(edges)
         tr = acc._edge
@@ -138,23 +138,16 @@ def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, u
         z = check_z(z_um, stack.shape[0])
         if stack.dtype.kind == "f" and not np.isfinite(stack).all():
             raise ValueError("stack contains NaN or infinite values")
-        # Summed slice by slice into float32 exactly as the accumulator does, so both give the same image.
-        total = np.zeros(stack.shape[1:], np.float32)
-        for image in stack:
-            cv2.accumulate(image, total)
-        mean_image = total * np.float32(1.0 / z.size)
+        mean_image = (_stack_sum(stack) * (1.0 / z.size)).astype(np.float32)
         edges, magnitude, thresholds = _detect_edges(mean_image, upper, lower)
         flat = np.flatnonzero(edges)
-        # Whole-frame measures (the same calls as the accumulator's, so the values agree to the bit), two slices
-        # at a time: cv2 releases the GIL. Only the edge points are kept: (K, M).
+        # The accumulator's running winner-take-all, on the edge points only, fed with the same whole-frame
+        # focus measures (computed two slices at a time: cv2 releases the GIL): the values agree to the bit.
+        tracker = _PeakTracker((flat.size,), 1, None, keep_sum=False)
         with ThreadPoolExecutor(max_workers=2) as pool:
-            energy = np.stack(list(pool.map(lambda im: focus_measure(im, "tenengrad", window).ravel()[flat],
-                                            stack)))
-        index = np.argmax(energy, axis=0)
-        cols = np.arange(flat.size)
-        k_max = z.size - 1
-        around = {-1: energy[np.maximum(index - 1, 0), cols], 1: energy[np.minimum(index + 1, k_max), cols]}
-        depth, _, ok = locate_peak(index, energy[index, cols], around, z, interpolation)
+            for scores in pool.map(lambda im: focus_measure(im, "tenengrad", window).ravel()[flat], stack):
+                tracker.add(scores, None)
+        depth, _, ok = tracker.locate(z, interpolation)
 
     depth_map = np.full(edges.shape, np.nan, np.float32)
     depth_map.ravel()[flat] = depth
@@ -164,16 +157,26 @@ def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, u
                       mean_image=mean_image, magnitude=magnitude, thresholds=thresholds, options=options)
 
 
+def _stack_sum(stack: np.ndarray) -> np.ndarray:
+    """Sum over the slices as float64, exact for integer stacks: the value the accumulator's float64 running sum
+    reaches, so batch and accumulator agree on the mean image."""
+    if stack.dtype.kind == "u":
+        return stack.sum(axis=0, dtype=np.uint32 if stack.dtype == np.uint8 else np.uint64).astype(np.float64)
+    total = np.zeros(stack.shape[1:], np.float64)
+    for image in stack:
+        cv2.accumulate(image, total)
+    return total
+
+
 def _detect_edges(image: np.ndarray, upper: float, lower: float) -> tuple[np.ndarray, np.ndarray, tuple]:
     """Sobel magnitude, non-maximum suppression and quantile hysteresis ([1]_ Sect. 3.2 steps 2-4)."""
     gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3)
     mag = cv2.magnitude(gx, gy)
-    interior = mag[1:-1, 1:-1]
-    lo, hi = np.quantile(interior, [lower, upper])
+    lo, hi = _quantiles(np.ascontiguousarray(mag[1:-1, 1:-1]), lower, upper)
     if not hi > 0:
         # A flat image: no magnitude anywhere, so no edge; quantiles of zeros would make every pixel one.
-        return np.zeros(image.shape, bool), mag, (float(lo), float(hi))
+        return np.zeros(image.shape, bool), mag, (lo, hi)
     keep = _non_maximum_suppression(mag, gx, gy)
     weak = keep & (mag >= lo)
     strong = keep & (mag >= hi)
@@ -181,29 +184,52 @@ def _detect_edges(image: np.ndarray, upper: float, lower: float) -> tuple[np.nda
     seeded = np.zeros(n, bool)
     seeded[labels[strong]] = True
     seeded[0] = False
-    return seeded[labels], mag, (float(lo), float(hi))
+    return seeded[labels], mag, (lo, hi)
+
+
+_QUANTILE_BINS = 65536
+
+
+def _quantiles(values: np.ndarray, lower: float, upper: float) -> tuple[float, float]:
+    """The ``lower`` and ``upper`` quantiles of non-negative ``values``, from a 65536-bin histogram over
+    [0, max]: each is the lower edge of the first bin at which the cumulative count reaches the fraction, so it
+    is within max/65536 below the exact order statistic (a full sort costs four times as long)."""
+    top = float(values.max())
+    if not top > 0:
+        return 0.0, 0.0
+    span = top * (1.0 + 1e-6)  # calcHist's upper bound is exclusive
+    hist = cv2.calcHist([values], [0], None, [_QUANTILE_BINS], [0.0, span]).ravel()
+    cumulative = np.cumsum(hist)
+    bins = np.searchsorted(cumulative, [lower * values.size, upper * values.size])
+    lo, hi = (float(b) * span / _QUANTILE_BINS for b in bins)
+    return lo, hi
+
+
+# Neighbour pairs along the four quantised gradient directions, as 3x3 dilation kernels: the dilation gives the
+# larger of the two neighbours in one cv2 pass.
+_NMS_KERNELS = {name: np.array(k, np.uint8) for name, k in {
+    "horizontal": [[0, 0, 0], [1, 0, 1], [0, 0, 0]],
+    "vertical": [[0, 1, 0], [0, 0, 0], [0, 1, 0]],
+    "down_right": [[1, 0, 0], [0, 0, 0], [0, 0, 1]],
+    "up_right": [[0, 0, 1], [0, 0, 0], [1, 0, 0]],
+}.items()}
 
 
 def _non_maximum_suppression(mag: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-    """Pixels whose magnitude is a maximum along the gradient direction, quantised to 0/45/90/135 degrees ([2]_).
-
-    Ties keep the pixel on the side of larger index only, so a two-pixel-wide plateau gives a one-pixel edge.
-    The one-pixel border is never an edge: its Sobel values are extrapolated.
+    """Pixels whose magnitude is >= both neighbours along the gradient direction, quantised to 0/45/90/135
+    degrees ([2]_). An exact tie keeps both pixels. The one-pixel border is never an edge: its Sobel values are
+    extrapolated.
     """
     ax, ay = np.abs(gx), np.abs(gy)
-    horizontal = ay <= _TAN_22_5 * ax  # gradient along x: compare left and right
+    horizontal = ay <= _TAN_22_5 * ax
     vertical = ax <= _TAN_22_5 * ay
     diag = ~(horizontal | vertical)
     down_right = diag & ((gx > 0) == (gy > 0))  # gradient towards +x+y (rows grow downwards)
-    c = mag[1:-1, 1:-1]
-
-    def is_max(before, after):
-        return (c > before) & (c >= after)
-
-    keep = np.zeros(mag.shape, bool)
-    k = keep[1:-1, 1:-1]
-    k |= horizontal[1:-1, 1:-1] & is_max(mag[1:-1, :-2], mag[1:-1, 2:])
-    k |= vertical[1:-1, 1:-1] & is_max(mag[:-2, 1:-1], mag[2:, 1:-1])
-    k |= down_right[1:-1, 1:-1] & is_max(mag[:-2, :-2], mag[2:, 2:])
-    k |= (diag & ~down_right)[1:-1, 1:-1] & is_max(mag[:-2, 2:], mag[2:, :-2])
-    return keep & (mag > 0)
+    sectors = dict(horizontal=horizontal, vertical=vertical, down_right=down_right, up_right=diag & ~down_right)
+    neighbour_max = np.zeros_like(mag)
+    for name, mask in sectors.items():
+        np.copyto(neighbour_max, cv2.dilate(mag, _NMS_KERNELS[name], borderType=cv2.BORDER_REPLICATE),
+                  where=mask)
+    keep = (mag >= neighbour_max) & (mag > 0)
+    keep[0, :] = keep[-1, :] = keep[:, 0] = keep[:, -1] = False
+    return keep

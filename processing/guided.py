@@ -10,17 +10,20 @@ References
 ----------
 .. [1] K. He, J. Sun, X. Tang, "Guided image filtering", IEEE TPAMI 35 (2013) 1397-1409, Algorithm 1 and
        eq. 19-21.
+.. [2] K. He, J. Sun, "Fast guided filter", arXiv:1505.00996 (2015).
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from processing._box import box_mean
 
 
 def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps,
-                  weights: np.ndarray | None = None, residual_floor: float | None = None) -> np.ndarray:
+                  weights: np.ndarray | None = None, residual_floor: float | None = None,
+                  subsample: int = 1) -> np.ndarray:
     """Edge-preserving smoothing of ``src`` with the local linear model ``q = a . guide + b`` ([1]_ eq. 1, 19).
 
     Parameters
@@ -47,6 +50,9 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps,
         windows that lie on its own side and fit well, instead of the mean of all windows, which would round
         the crease off. ``residual_floor`` is the residual variance regarded as noise. ``None`` averages with
         the total weight alone ([1]_ eq. 8).
+    subsample : int, default 1
+        Compute the coefficients on a grid reduced by this factor and upsample them ([2]_): about
+        ``subsample**2`` times less work for smooth outputs such as depth maps. 1 is the exact filter.
 
     Returns
     -------
@@ -77,7 +83,8 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps,
         raise ValueError(f"eps must be positive (one value or one per guide channel), got {eps!r}")
     if residual_floor is not None and not (np.isfinite(residual_floor) and residual_floor > 0):
         raise ValueError(f"residual_floor must be a positive number or None, got {residual_floor!r}")
-    size = 2 * int(radius) + 1
+    if isinstance(subsample, bool) or not isinstance(subsample, (int, np.integer)) or subsample < 1:
+        raise ValueError(f"subsample must be a positive integer, got {subsample!r}")
 
     if weights is None:
         w = np.ones(src.shape, np.float32)
@@ -88,41 +95,71 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps,
         if not np.isfinite(w).all() or (w < 0).any():
             raise ValueError("weights must be finite and non-negative")
     support = w > 0
-    p = np.where(support, src, 0.0).astype(np.float32)
     # Filtering the offset from a reference value keeps the float32 covariance E[Ip] - E[I]E[p] from cancelling
     # when depths sit far from zero (stage coordinates of several mm).
-    ref = np.float32(np.median(p[support])) if support.any() else np.float32(0.0)
-    p -= ref
-    p *= w
+    ref = np.float32(np.median(src[support])) if support.any() else np.float32(0.0)
+    p = np.where(support, src - ref, 0.0).astype(np.float32)
 
+    if subsample == 1:
+        coef, bias, ok = _coefficients(channels, p, w, 2 * int(radius) + 1, eps_c, residual_floor)
+    else:
+        # Fast guided filter ([2]_): coefficients on a grid reduced by ``subsample`` (block means, the weighted
+        # source as the weighted block mean), upsampled bilinearly, applied to the full-resolution guide.
+        h, wd = src.shape
+        f = int(subsample)
+        pad = ((0, (-h) % f), (0, (-wd) % f))
+        small = (wd // f + (pad[1][1] > 0), h // f + (pad[0][1] > 0))
+        down = lambda x: cv2.resize(np.pad(x, pad, mode="reflect") if pad[0][1] or pad[1][1] else x, small,  # noqa: E731
+                                    interpolation=cv2.INTER_AREA)
+        w_s = down(w)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p_s = np.where(w_s > 0, down(w * p) / w_s, 0.0).astype(np.float32)
+        r_s = max(1, int(round(radius / f)))
+        coef, bias, ok = _coefficients([down(g) for g in channels], p_s, w_s, 2 * r_s + 1, eps_c, residual_floor)
+        full = (wd + pad[1][1], h + pad[0][1])
+        up = lambda x: cv2.resize(x, full, interpolation=cv2.INTER_LINEAR)[:h, :wd]  # noqa: E731
+        coef, bias = [up(c) for c in coef], up(bias)
+        ok = up(ok.astype(np.float32)) > 0
+    out = bias
+    for c, g in zip(coef, channels):
+        out += c * g
+    out[~ok] = np.nan
+    out += ref
+    return out.astype(np.float32, copy=False)
+
+
+def _coefficients(channels: list[np.ndarray], p: np.ndarray, w: np.ndarray, size: int, eps_c: np.ndarray,
+                  residual_floor: float | None) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Window-averaged linear coefficients ``(mean a_c, mean b)`` of the weighted guided filter, and the mask of
+    pixels whose windows hold any weight ([1]_ eq. 5-8, 19-21)."""
+    pw = p * w
     w_sum = box_mean(w, size)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(w_sum > 0, 1.0 / w_sum, 0.0).astype(np.float32)
         mean = lambda x: box_mean(x, size) * inv  # noqa: E731  (weighted window mean)
         wi = [w * g for g in channels]
         mu = [mean(x) for x in wi]
-        mean_p = mean(p)
-        cov_ip = [mean(g * p) - m * mean_p for g, m in zip(channels, mu)]
+        mean_p = mean(pw)
+        cov_ip = [mean(g * pw) - m * mean_p for g, m in zip(channels, mu)]
         n = len(channels)
         sigma = [[None] * n for _ in range(n)]
         for i in range(n):
             for j in range(i, n):
-                s = mean(wi[i] * channels[j]) - mu[i] * mu[j]
-                sigma[i][j] = sigma[j][i] = s
+                sigma[i][j] = sigma[j][i] = mean(wi[i] * channels[j]) - mu[i] * mu[j]
             sigma[i][i] = np.maximum(sigma[i][i], 0.0) + np.float32(eps_c[i])
         a = _solve_symmetric(sigma, cov_ip)
         b = mean_p - sum(ai * m for ai, m in zip(a, mu))
         win_w = w_sum
         if residual_floor is not None:
-            # Residual variance of the window's least-squares fit, var(p) - a . cov(I, p); p holds w * src.
-            var_p = mean(p * np.where(support, p / np.where(support, w, 1.0), 0.0)) - mean_p * mean_p
-            res = np.maximum(var_p - sum(ai * c for ai, c in zip(a, cov_ip)), 0.0)
+            # Residual variance of the window's least-squares fit: var(p) - a . cov(I, p).
+            res = np.maximum(mean(pw * p) - mean_p * mean_p - sum(ai * c for ai, c in zip(a, cov_ip)), 0.0)
             win_w = w_sum / (res + np.float32(residual_floor))
         coef_w = box_mean(win_w, size)
-        out = (sum(box_mean(ai * win_w, size) * g for ai, g in zip(a, channels)) + box_mean(b * win_w, size)) / coef_w
-    out[~(coef_w > 0)] = np.nan
-    out += ref
-    return out.astype(np.float32, copy=False)
+        ok = coef_w > 0
+        norm = np.where(ok, 1.0 / coef_w, 0.0).astype(np.float32)
+        coef = [box_mean(ai * win_w, size) * norm for ai in a]
+        bias = box_mean(b * win_w, size) * norm
+    return coef, bias, ok
 
 
 def _solve_symmetric(m: list[list[np.ndarray]], v: list[np.ndarray]) -> list[np.ndarray]:

@@ -274,7 +274,7 @@ class FocusResult:
 
 _DEFAULTS: dict[str, Any] = dict(
     measure="tenengrad", window=5, interpolation="gaussian", interp_step=1,
-    confidence_window=15, min_confidence=0.45, refine=True, guided_radius=8, guided_eps=0.05,
+    confidence_window=15, min_confidence=0.45, refine=True, guided_radius=8, guided_eps=0.05, guided_subsample=4,
     outlier_steps=1.0, discontinuity_steps=2.5,
 )
 
@@ -298,6 +298,9 @@ def _check_options(options: dict[str, Any]) -> dict[str, Any]:
     r = opts["guided_radius"]
     if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 1:
         raise ValueError(f"guided_radius must be a positive integer, got {r!r}")
+    g = opts["guided_subsample"]
+    if isinstance(g, bool) or not isinstance(g, (int, np.integer)) or g < 1:
+        raise ValueError(f"guided_subsample must be a positive integer, got {g!r}")
     if not float(opts["guided_eps"]) > 0:
         raise ValueError(f"guided_eps must be positive, got {opts['guided_eps']!r}")
     check_window(opts["confidence_window"], "confidence_window")
@@ -383,7 +386,7 @@ class FocusAccumulator:
             self._dense = _PeakTracker(image.shape, self.options["interp_step"], image.dtype, keep_sum=True)
             if self.edges:
                 self._edge = _PeakTracker(image.shape, 1, None, keep_sum=False)
-                self._image_sum = np.zeros(image.shape, np.float32)
+                self._image_sum = np.zeros(image.shape, np.float64)  # exact for integer images
         self._dense.add(scores[0], image)
         if self.edges:
             self._edge.add(scores[1], None)
@@ -463,7 +466,7 @@ def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarra
     guide = [_normalised_guide(aif, dtype), xx, yy]
     eps = [opts["guided_eps"], _PLANE_EPS_PX2, _PLANE_EPS_PX2]
     smooth = guided_filter(guide, raw, opts["guided_radius"], eps, conf * keep,
-                           residual_floor=(_RESIDUAL_FLOOR_STEPS * dz_um) ** 2)
+                           residual_floor=(_RESIDUAL_FLOOR_STEPS * dz_um) ** 2, subsample=opts["guided_subsample"])
     return np.where(keep, smooth, np.nan).astype(np.float32), outliers
 
 

@@ -1,0 +1,149 @@
+"""Z-sweep metrology speed: dense shape from focus and edge from focus on a seed-002-sized stack.
+
+Run from the repository root::
+
+    .venv/bin/python bench/bench_focus.py            # prints the table
+    .venv/bin/python bench/bench_focus.py --write    # and replaces the focus section of docs/benchmarks.md
+
+The stack is 35 x 576 x 768 uint8 (seed 002: 35 slices at 6 µm, 768 x 576 pixels), rendered by the simulator
+(truncated pyramids, procedural texture). Each timing is the median of several runs in this process; the
+baseline, a plain textbook implementation (Tenengrad, 9x9 box, ``argmax`` over the whole float focus volume,
+three-point Gaussian interpolation), runs in the same process, so the ratio holds whatever else the machine is
+doing. Peak memory is the largest block of Python/numpy allocations during one call (tracemalloc).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from processing.eff import edge_from_focus  # noqa: E402
+from processing.sff import shape_from_focus  # noqa: E402
+
+SECTION_START = "<!-- focus:start -->"
+SECTION_END = "<!-- focus:end -->"
+
+
+def textbook_shape_from_focus(stack: np.ndarray, z_um: np.ndarray) -> np.ndarray:
+    """The plain textbook pipeline, written the obvious way: the whole (K, H, W) float32 focus volume
+    (Tenengrad, 9x9 box mean), ``argmax`` over it, three-point Gaussian interpolation on a uniform Z grid
+    (Nayar & Nakagawa 1994). Peaks at the first or last slice are NaN. Heights in µm.
+
+    This is the speed baseline; ``shape_from_focus`` with ``window=9, interp_step=1, refine=False,
+    min_confidence=0`` computes the same map slice by slice (tests/test_sff.py checks that they agree).
+    """
+    k_slices = stack.shape[0]
+    volume = np.empty(stack.shape, np.float32)
+    scale = 1.0 / 255.0**2
+    for k, image in enumerate(stack):
+        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3)
+        volume[k] = cv2.blur(gx * gx + gy * gy, (9, 9)) * np.float32(scale)
+    index = np.argmax(volume, axis=0)
+    kc = np.clip(index, 1, k_slices - 2)
+    rows, cols = np.indices(index.shape)
+    ln = [np.log(np.maximum(volume[kc + d, rows, cols], 1e-20)) for d in (-1, 0, 1)]
+    den = 2.0 * (ln[0] - 2.0 * ln[1] + ln[2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where(den != 0, (ln[0] - ln[2]) / den, np.nan)
+    dz = (z_um[-1] - z_um[0]) / (k_slices - 1)
+    depth = z_um[kc] + offset * dz
+    depth[(index == 0) | (index == k_slices - 1)] = np.nan
+    return depth.astype(np.float32)
+
+
+def make_stack(shape=(576, 768), n_slices: int = 35, dz_um: float = 6.0):
+    from drivers.sim import MicroscopeOptics, render_focus_stack, surfaces
+
+    optics = MicroscopeOptics(na=0.4, magnification=4.16)  # seed 002: NA 0.4, 0.83 µm pixels
+    surf = surfaces.truncated_pyramids(shape, optics.px_um, height_um=150.0, pitch_um=250.0)
+    z = -10.0 + np.arange(n_slices) * dz_um
+    return render_focus_stack(surf, z, optics=optics, seed=0)
+
+
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """Median wall time (s) over ``repeats`` runs after one warm-up, and peak traced memory (MiB) of one run."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    tracemalloc.start()
+    fn()
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return statistics.median(times), peak / 2**20
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--write", action="store_true", help="update the focus section of docs/benchmarks.md")
+    args = parser.parse_args(argv)
+
+    fs = make_stack()
+    stack, z = fs.stack, fs.z_um
+    frame_mib = stack[0].nbytes / 2**20
+    rows = []
+    t_tb, m_tb = timed(lambda: textbook_shape_from_focus(stack, z), args.repeats)
+    rows.append(("textbook SFF (9x9, full volume argmax, Gaussian)", t_tb, m_tb))
+    t_raw, m_raw = timed(lambda: shape_from_focus(stack, z, window=9, interp_step=1, refine=False,
+                                                  min_confidence=0.0), args.repeats)
+    rows.append(("shape_from_focus, textbook options (accumulator)", t_raw, m_raw))
+    t_sff, m_sff = timed(lambda: shape_from_focus(stack, z), args.repeats)
+    rows.append(("shape_from_focus, full pipeline (defaults)", t_sff, m_sff))
+    t_eff, m_eff = timed(lambda: edge_from_focus(stack, z), args.repeats)
+    rows.append(("edge_from_focus (defaults)", t_eff, m_eff))
+
+    lines = [
+        SECTION_START,
+        "## Z-sweep metrology (shape from focus, edge from focus)",
+        "",
+        f"Command: `.venv/bin/python bench/bench_focus.py --write` (median of {args.repeats} runs).",
+        f"Stack: {stack.shape[0]} x {stack.shape[1]} x {stack.shape[2]} uint8 (seed 002's size), simulator "
+        f"truncated pyramids. Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"OpenCV {cv2.__version__}, numpy {np.__version__}. One frame is {frame_mib:.2f} MiB.",
+        "",
+        "| what | time (s) | vs textbook | peak traced memory (MiB) | in frames |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for name, t, m in rows:
+        lines.append(f"| {name} | {t:.3f} | {t / t_tb:.2f} | {m:.1f} | {m / frame_mib:.0f} |")
+    lines += [
+        "",
+        "Goals (issue 3): full dense pipeline <= 0.15 s, EFF <= 0.05 s on this 2-core machine. The peak memory of",
+        "the streaming calls does not include the input stack (the caller's); the textbook's includes its",
+        "K-slice float32 focus volume.",
+        SECTION_END,
+    ]
+    text = "\n".join(lines)
+    print(text)
+    if args.write:
+        doc = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
+        old = doc.read_text() if doc.exists() else "# Benchmarks\n"
+        if SECTION_START in old:
+            head, rest = old.split(SECTION_START, 1)
+            tail = rest.split(SECTION_END, 1)[1] if SECTION_END in rest else ""
+            new = head + text + tail
+        else:
+            new = old.rstrip("\n") + "\n\n" + text + "\n"
+        tmp = doc.with_suffix(".md.tmp")
+        tmp.write_text(new)
+        os.replace(tmp, doc)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,218 @@
+"""Writing measurement results: TIFF data, false-colour PNG, PLY point clouds.
+
+Conventions: heights in µm, invalid points NaN in rasters and absent from point clouds; point x = column *
+``px_um``, y = row * ``px_um`` (origin at the top-left pixel centre, y growing downwards as in the image), z the
+height. Every file is written to a temporary file beside the target and moved into place with ``os.replace``,
+so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import plyfile
+import tifffile
+
+
+def _atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
+    """Run ``write(tmp_path)`` and move the result to ``path``; the temp file is removed on failure."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _check_2d(name: str, image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim != 2 or min(image.shape) < 1:
+        raise ValueError(f"{name} must be a non-empty 2-D array, got shape {image.shape}")
+    return image
+
+
+def _check_px(px_um: float) -> float:
+    if not (isinstance(px_um, (int, float, np.floating, np.integer)) and np.isfinite(px_um) and px_um > 0):
+        raise ValueError(f"px_um must be a positive number, got {px_um!r}")
+    return float(px_um)
+
+
+def write_tiff(path: str | os.PathLike, image: np.ndarray, *, unit: str | None = None) -> Path:
+    """Write a 2-D array as a single-page TIFF, keeping its dtype (float32 depth maps keep their NaNs).
+
+    Parameters
+    ----------
+    path
+        Target file.
+    image : (H, W) ndarray of uint8, uint16, float32 or float64 (float64 is stored as float32)
+        Depth in µm (NaN = invalid), confidence, or an all-in-focus image.
+    unit
+        Stored in the TIFF ImageDescription as JSON ``{"unit": ...}`` (e.g. ``"um"`` for a depth map).
+
+    Returns
+    -------
+    Path of the written file.
+    """
+    image = _check_2d("image", image)
+    if image.dtype == np.float64:
+        image = image.astype(np.float32)
+    if image.dtype not in (np.uint8, np.uint16, np.float32):
+        raise ValueError(f"image dtype must be uint8, uint16, float32 or float64, got {image.dtype}")
+    description = json.dumps({"unit": unit, "invalid": "NaN" if image.dtype.kind == "f" else None})
+    return _atomic_write(path, lambda tmp: tifffile.imwrite(tmp, image, description=description,
+                                                            metadata=None))
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
+    """Write an intensity image (e.g. all-in-focus) as a grey PNG: uint8/uint16 as they are, floats rounded and
+    clipped to 8 bit if their range fits [0, 255], else scaled from their min-max to 16 bit."""
+    image = _check_2d("image", image)
+    if image.dtype.kind == "f":
+        finite = image[np.isfinite(image)]
+        lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 0.0)
+        if lo >= 0.0 and hi <= 255.0:
+            image = np.clip(np.rint(np.nan_to_num(image)), 0, 255).astype(np.uint8)
+        else:
+            scale = 65535.0 / (hi - lo) if hi > lo else 0.0
+            image = np.clip(np.rint((np.nan_to_num(image, nan=lo) - lo) * scale), 0, 65535).astype(np.uint16)
+    elif image.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"image dtype must be uint8, uint16 or float, got {image.dtype}")
+    return _write_encoded(path, ".png", image)
+
+
+def _write_encoded(path: str | os.PathLike, ext: str, image: np.ndarray) -> Path:
+    ok, buf = cv2.imencode(ext, image)
+    if not ok:
+        raise ValueError(f"cv2 could not encode a {image.shape} {image.dtype} image as {ext}")
+    return _atomic_write(path, lambda tmp: Path(tmp).write_bytes(buf.tobytes()))
+
+
+def _nice_length(target: float) -> float:
+    """The 1-2-5 series value nearest below ``target`` (> 0)."""
+    exp = np.floor(np.log10(target))
+    for m in (5.0, 2.0, 1.0):
+        if m * 10**exp <= target:
+            return m * 10**exp
+    return 10**exp
+
+
+def write_depth_png(path: str | os.PathLike, depth_um: np.ndarray, px_um: float, *, vmin_um: float | None = None,
+                    vmax_um: float | None = None, colormap: int = cv2.COLORMAP_VIRIDIS) -> Path:
+    """False-colour picture of a depth map with a colour bar (heights in µm) and a lateral scale bar.
+
+    Parameters
+    ----------
+    depth_um : (H, W) float
+        Heights in µm; NaN (invalid) is drawn mid-grey.
+    px_um
+        Lateral pixel size in µm, for the scale bar.
+    vmin_um, vmax_um
+        Colour range; default the 1st and 99th percentile of the valid heights.
+    colormap
+        An OpenCV colour map.
+
+    Raises
+    ------
+    ValueError
+        If ``depth_um`` is not 2-D, has no valid point, ``px_um`` is not positive or ``vmin_um >= vmax_um``.
+    """
+    depth = _check_2d("depth_um", depth_um).astype(np.float32)
+    px_um = _check_px(px_um)
+    valid = np.isfinite(depth)
+    if not valid.any():
+        raise ValueError("depth_um has no valid (finite) point to draw")
+    lo = float(np.percentile(depth[valid], 1)) if vmin_um is None else float(vmin_um)
+    hi = float(np.percentile(depth[valid], 99)) if vmax_um is None else float(vmax_um)
+    if hi == lo and vmin_um is None and vmax_um is None:
+        lo, hi = lo - 0.5, hi + 0.5
+    if not hi > lo:
+        raise ValueError(f"need vmin_um < vmax_um, got {lo} and {hi}")
+    h, w = depth.shape
+    norm = np.clip((np.nan_to_num(depth, nan=lo) - lo) / (hi - lo), 0.0, 1.0)
+    picture = cv2.applyColorMap(np.rint(norm * 255).astype(np.uint8), colormap)
+    picture[~valid] = (128, 128, 128)
+
+    # Canvas: the map, a colour bar with labels on the right, a scale bar underneath. Sizes follow the image so
+    # a 128 px map and a 2048 px map both stay legible.
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, max(0.35, h / 600.0)
+    thick = max(1, int(round(scale * 2)))
+    (tw, th), _ = cv2.getTextSize(f"{-abs(hi):.2f} um", font, scale, thick)
+    bar_w, gap = max(8, w // 30), max(6, w // 60)
+    margin = th + 2 * gap
+    canvas = np.full((h + 2 * margin, w + 3 * gap + bar_w + tw + gap, 3), 255, np.uint8)
+    canvas[margin:margin + h, gap:gap + w] = picture
+    ramp = np.linspace(255, 0, h).astype(np.uint8)[:, None].repeat(bar_w, axis=1)
+    bx = 2 * gap + w
+    canvas[margin:margin + h, bx:bx + bar_w] = cv2.applyColorMap(ramp, colormap)
+    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+        y = margin + int(round((1.0 - frac) * (h - 1)))
+        cv2.line(canvas, (bx + bar_w, y), (bx + bar_w + gap // 2, y), (0, 0, 0), 1)
+        cv2.putText(canvas, f"{lo + frac * (hi - lo):.2f} um", (bx + bar_w + gap, y + th // 2), font, scale,
+                    (0, 0, 0), thick, cv2.LINE_AA)
+    length_um = _nice_length(0.25 * w * px_um)
+    length_px = int(round(length_um / px_um))
+    y = margin + h + gap
+    cv2.line(canvas, (gap, y), (gap + length_px, y), (0, 0, 0), max(2, thick))
+    label = f"{length_um:g} um"
+    cv2.putText(canvas, label, (gap + length_px + gap, y + th // 2), font, scale, (0, 0, 0), thick, cv2.LINE_AA)
+    return _write_encoded(path, ".png", canvas)
+
+
+def depth_to_points(depth_um: np.ndarray, px_um: float,
+                    intensity: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Valid points of a depth map (or of an edge map's ``depth_um``) as an (N, 3) array of x, y, z in µm.
+
+    Returns the points (float64, row-major order) and the intensity at them (float32) if ``intensity`` is given.
+    """
+    depth = _check_2d("depth_um", depth_um)
+    px_um = _check_px(px_um)
+    rows, cols = np.nonzero(np.isfinite(depth))
+    points = np.column_stack([cols * px_um, rows * px_um, depth[rows, cols].astype(np.float64)])
+    if intensity is None:
+        return points, None
+    intensity = np.asarray(intensity)
+    if intensity.shape != depth.shape:
+        raise ValueError(f"intensity shape {intensity.shape} differs from depth_um shape {depth.shape}")
+    return points, intensity[rows, cols].astype(np.float32)
+
+
+def write_ply(path: str | os.PathLike, points_um: np.ndarray, intensity: np.ndarray | None = None) -> Path:
+    """Binary little-endian PLY point cloud: float32 ``x, y, z`` in µm, and with ``intensity`` a float32
+    ``intensity`` property (CloudCompare reads it as a scalar field) plus grey ``red, green, blue`` bytes
+    (for MeshLab and Open3D, which show colours) scaled from the intensity range.
+
+    Raises
+    ------
+    ValueError
+        If ``points_um`` is not (N, 3), holds non-finite values, or ``intensity`` is not (N,).
+    """
+    pts = np.asarray(points_um, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points_um must be (N, 3), got shape {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError("points_um holds NaN or infinite values; drop invalid points first (depth_to_points)")
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if intensity is not None:
+        inten = np.asarray(intensity, dtype=np.float32)
+        if inten.shape != (pts.shape[0],):
+            raise ValueError(f"intensity must be ({pts.shape[0]},), got shape {inten.shape}")
+        fields += [("intensity", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertex = np.empty(pts.shape[0], dtype=fields)
+    vertex["x"], vertex["y"], vertex["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    if intensity is not None:
+        vertex["intensity"] = inten
+        lo, hi = (float(inten.min()), float(inten.max())) if inten.size else (0.0, 0.0)
+        grey = np.rint((inten - lo) * (255.0 / (hi - lo))) if hi > lo else np.full(inten.shape, 128.0)
+        vertex["red"] = vertex["green"] = vertex["blue"] = grey.astype(np.uint8)
+    data = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
+    return _atomic_write(path, lambda tmp: data.write(tmp))
