@@ -120,10 +120,22 @@ def test_autostereoscopic_world_from_config():
     white = world.renderer.white()
     gaps = frame.image[white == 0]
     assert frame.image[white > 0.5].mean() > 100 * max(gaps.mean(), 1.0)  # gaps between the EIs are dark
+    # The configured texture is coarse enough for the lenslets to resolve: the EIs carry contrast.
+    flat = frame.image / np.maximum(white, 1e-3)
+    assert np.std(flat[white > 0.9]) / np.mean(flat[white > 0.9]) > 0.1
     # A white target placed under the lens gives the flat field.
     world.place(surfaces.tilted_plane(SHAPE, world.px_um, slope_x=0.0, texture="none", mean_albedo=1.0))
     assert np.allclose(world.irradiance(0.0), world.renderer.white(), atol=1e-3)
     assert isinstance(world, SimWorld)
+
+
+def test_objective_vignetting_shapes_the_white_image():
+    plain, vignetted = (MlaOptics(vignetting=v).renderer(surfaces.tilted_plane(SHAPE, MlaOptics().px_um,
+                                                                               slope_x=0.0, texture="none")).white()
+                        for v in (0.0, 0.4))
+    lit = plain > 0.5
+    ratio = vignetted[lit] / plain[lit]
+    assert ratio.max() <= 1.0 and ratio.min() == pytest.approx(0.6, abs=0.05)  # corner lenslets lose ~40 %
 
 
 def test_mla_bad_input():

@@ -243,3 +243,12 @@ def test_bad_input_names_the_argument():
         render_focus_stack(s, [0.0])
     with pytest.raises(ValueError, match="z_um"):
         render_focus_stack(surfaces.step((10, 10), PX), [])
+
+
+def test_vignetting_darkens_the_corners_by_the_asked_fraction():
+    optics = MicroscopeOptics(vignetting=0.3)
+    grey = surfaces.tilted_plane((61, 81), optics.px_um, slope_x=0.0, texture="none", mean_albedo=0.5)
+    img = DefocusRenderer(grey, optics).render(0.0)
+    assert img[30, 40] == pytest.approx(0.5, rel=1e-3)
+    assert img[0, 0] / img[30, 40] == pytest.approx(0.7, rel=0.01)
+    assert img[30, 0] / img[30, 40] == pytest.approx(1 - 0.3 * 40**2 / (40**2 + 30**2), rel=0.01)

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from drivers.sim._validate import check_na, check_positive
-from drivers.sim.optics import Z_REUSE_UM, DefocusRenderer, MicroscopeOptics
+from drivers.sim.optics import Z_REUSE_UM, DefocusRenderer, MicroscopeOptics, vignetting_map
 from drivers.sim.surfaces import Surface
 
 PACKINGS = ("rectangular", "hexagonal")
@@ -68,6 +68,9 @@ class MlaOptics:
         Displacement (x, y) of the lenslet grid from the sensor centre, in pixels.
     fill_factor
         Diameter of each EI's illuminated disc relative to the pitch.
+    vignetting
+        Relative irradiance the objective loses at the sensor corners (0 = none), quadratic in radius; it shapes
+        the white image and every frame alike.
     """
 
     na: float = 0.28
@@ -81,6 +84,7 @@ class MlaOptics:
     rotation_deg: float = 0.0
     offset_px: tuple[float, float] = (0.0, 0.0)
     fill_factor: float = 0.95
+    vignetting: float = 0.0
 
     def __post_init__(self) -> None:
         check_na(self.na)
@@ -95,6 +99,8 @@ class MlaOptics:
             raise ValueError(f"rotation_deg must be within ±45°, got {self.rotation_deg!r}")
         if not 0.0 < self.fill_factor <= 1.0:
             raise ValueError(f"fill_factor must be in (0, 1], got {self.fill_factor!r}")
+        if not 0.0 <= self.vignetting < 1.0:
+            raise ValueError(f"vignetting must be in [0, 1), got {self.vignetting!r}")
         if self.pitch_px < 4:
             raise ValueError(f"pitch_um ({self.pitch_um}) must span at least 4 sensor pixels")
 
@@ -194,6 +200,9 @@ class MlaRenderer:
         radius = optics.fill_factor * optics.pitch_px / 2.0
         edge = np.clip((radius - r) / _EDGE_PX + 0.5, 0.0, 1.0)
         self._pupil = (edge * (1.0 - 0.15 * (r / radius) ** 2)).astype(np.float32)
+        objective = vignetting_map((h, w), optics.vignetting)
+        if objective is not None:
+            self._pupil *= objective
         self.last_hit_um: np.ndarray | None = None
 
     def white(self) -> np.ndarray:

@@ -115,7 +115,7 @@ class DefocusRenderer:
         self._albedo = np.ascontiguousarray(surface.albedo, dtype=np.float32)
         self._height = surface.height_um.astype(np.float32)
         self._sigma0_px = optics.diffraction_sigma_um / optics.px_um
-        self._gain = _vignetting_map(surface.shape, optics.vignetting)
+        self._gain = vignetting_map(surface.shape, optics.vignetting)
         self._cached_z: float | None = None
         self._cached: np.ndarray | None = None
 
@@ -169,7 +169,8 @@ class DefocusRenderer:
         return out
 
 
-def _vignetting_map(shape: tuple[int, int], vignetting: float) -> np.ndarray | None:
+def vignetting_map(shape: tuple[int, int], vignetting: float) -> np.ndarray | None:
+    """Relative irradiance ``1 - vignetting * (r / r_corner)^2`` of an objective's field; None when no loss."""
     if vignetting == 0.0:
         return None
     h, w = shape

@@ -180,11 +180,11 @@ class SimWorld:
 
 
 def surface_from_config(kind: str, shape: tuple[int, int], px_um: float, height_um: float,
-                        surface_file: str | None = None, seed: int = 0) -> Surface:
-    """The built-in surface ``kind`` scaled to the field of view and to ``height_um``."""
+                        surface_file: str | None = None, seed: int = 0, texture_scale_um: float = 3.0) -> Surface:
+    """The built-in surface ``kind`` scaled to the field of view and to ``height_um``, procedurally textured."""
     h, w = shape
     field_um = min(h, w) * px_um
-    texture = {"texture_seed": seed}
+    texture = {"texture_seed": seed, "texture_scale_um": texture_scale_um}
     if kind == "step":
         return surfaces.step(shape, px_um, height_um=height_um, **texture)
     if kind == "spherical_cap":
@@ -238,11 +238,14 @@ def world_from_config(optics, simulator) -> SimWorld:
             **({} if mla is None else {"pitch_um": mla.pitch_um, "focal_length_um": mla.focal_length_um,
                                        "packing": mla.packing, "rotation_deg": mla.rotation_deg}),
         )
+        # Texture finer than a lenslet resolves would leave the EIs blank: twice the lenslet-view blur.
+        texture_scale_um = 2.0 * head.lenslet_view_optics().diffraction_sigma_um
     else:
         head = MicroscopeOptics(na=optics.na, magnification=optics.magnification,
                                 sensor_pixel_um=optics.sensor_pixel_um, wavelength_um=optics.wavelength_um)
+        texture_scale_um = 3.0
     surface = surface_from_config(simulator.surface, shape, head.px_um, simulator.height_um,
-                                  simulator.surface_file, simulator.seed)
+                                  simulator.surface_file, simulator.seed, texture_scale_um)
     vibration = Vibration(simulator.vibration_rms_px, seed=simulator.seed + 1)
     return SimWorld(surface, head, full_well_e=simulator.full_well_e, read_noise_e=simulator.read_noise_e,
                     vibration=vibration, seed=simulator.seed)
