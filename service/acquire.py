@@ -124,13 +124,19 @@ def acquire_zsweep(
             light = spec.light if spec.light is not None else {head.light.channels()[0]: DEFAULT_LIGHT_PCT}
             head.light.apply(light)
             frame_timeout_s = config.camera.timeout_s + settings.exposure_us * 1e-6
+
+            def start_move(z_um: float) -> float:
+                """Start the move; returns the time it may take (twice the travel time, plus the reply timeout)."""
+                distance_um = abs(z_um - stage.position_um())
+                stage.move_to(z_um)
+                return config.stage.timeout_s + 2.0 * distance_um / stage.velocity_um_s()
+
+            move_timeout_s = start_move(targets[0])
             for index, z_target in enumerate(targets):
                 if cancelled():
                     raise JobCancelled(f"cancelled after {index} of {len(targets)} slices")
                 head.check_not_stopped()
-                distance_um = abs(z_target - stage.position_um())
-                stage.move_and_wait(z_target, timeout_s=config.stage.timeout_s + 2.0 * distance_um
-                                    / stage.velocity_um_s())
+                stage.wait_on_target(move_timeout_s)
                 head.check_not_stopped()
                 if spec.settle_s is not None:
                     time.sleep(spec.settle_s)
@@ -138,7 +144,11 @@ def acquire_zsweep(
                     head.settle()
                 frame = camera.grab(1, timeout_s=frame_timeout_s)[0]
                 head.check_not_stopped()
-                record = writer.add(index, z_target, stage.position_um(), frame)
+                z_um = stage.position_um()
+                # The next move runs while this frame is written and handed to processing.
+                if index + 1 < len(targets):
+                    move_timeout_s = start_move(targets[index + 1])
+                record = writer.add(index, z_target, z_um, frame)
                 on_slice(record, frame.image)
     except DeviceError as exc:
         if instrument.emergency_stopped and not isinstance(exc, EmergencyStopped):
