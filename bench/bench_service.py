@@ -117,6 +117,11 @@ def main() -> None:
         f"| of which after the last frame (finish processing, export, report) | {latency_s:.3f} s "
         f"| {latency_s / bare_s:.2f} |",
         "",
+        "The overhead is mostly CPU shared with the simulator on this 2-core machine: processing (about 7 ms per "
+        "slice) runs while the simulated camera renders the next frame, which real hardware would not ask of the "
+        "CPU. Raw-data writes (two fsynced files per slice) overlap the next stage move. Runs on a busy machine "
+        "vary: earlier runs of the same command gave ratios up to 1.34.",
+        "",
     ]
     text = "\n".join(lines)
     print(text)
