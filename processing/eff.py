@@ -143,11 +143,14 @@ def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, u
         flat = np.flatnonzero(edges)
         # The accumulator's running winner-take-all, on the edge points only, fed with the same whole-frame
         # focus measures (computed two slices at a time: cv2 releases the GIL): the values agree to the bit.
-        tracker = _PeakTracker((flat.size,), 1, None, keep_sum=False)
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            for scores in pool.map(lambda im: focus_measure(im, "tenengrad", window).ravel()[flat], stack):
-                tracker.add(scores, None)
-        depth, _, ok = tracker.locate(z, interpolation)
+        if flat.size:
+            tracker = _PeakTracker((flat.size,), 1, None, keep_sum=False)
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                for scores in pool.map(lambda im: focus_measure(im, "tenengrad", window).ravel()[flat], stack):
+                    tracker.add(scores, None)
+            depth, _, ok = tracker.locate(z, interpolation)
+        else:
+            depth, ok = np.zeros(0, np.float32), np.zeros(0, bool)
 
     depth_map = np.full(edges.shape, np.nan, np.float32)
     depth_map.ravel()[flat] = depth

@@ -1,0 +1,117 @@
+"""Result files: float TIFF depth with NaN, confidence TIFF, false-colour PNG, PLY point clouds."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import plyfile
+import pytest
+import tifffile
+
+from processing.eff import edge_from_focus
+from processing.export import depth_to_points, write_depth_png, write_ply, write_png, write_tiff
+from processing.sff import shape_from_focus
+
+
+def depth_map():
+    yy, xx = np.indices((40, 60))
+    depth = (10.0 + 0.5 * xx + 0.25 * yy).astype(np.float32)
+    depth[5:9, 7:12] = np.nan
+    return depth
+
+
+def test_depth_tiff_round_trips_float32_with_nan_and_records_the_unit(tmp_path):
+    depth = depth_map()
+    path = write_tiff(tmp_path / "depth.tif", depth, unit="um")
+    back = tifffile.imread(path)
+    assert back.dtype == np.float32
+    np.testing.assert_array_equal(back, depth)  # NaNs in the same places, values bit-exact
+    with tifffile.TiffFile(path) as tif:
+        assert json.loads(tif.pages[0].description) == {"unit": "um", "invalid": "NaN"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["depth.tif"]  # no temp file left behind
+
+
+def test_confidence_and_all_in_focus_tiffs_keep_their_dtype(tmp_path):
+    conf = np.linspace(0, 1, 600, dtype=np.float64).reshape(20, 30)
+    aif = np.arange(600, dtype=np.uint16).reshape(20, 30)
+    np.testing.assert_array_equal(tifffile.imread(write_tiff(tmp_path / "c.tif", conf)), conf.astype(np.float32))
+    np.testing.assert_array_equal(tifffile.imread(write_tiff(tmp_path / "a.tif", aif)), aif)
+
+
+def test_png_of_an_all_in_focus_image(tmp_path):
+    aif = np.linspace(0, 255, 1200, dtype=np.float32).reshape(30, 40)
+    back = cv2.imread(str(write_png(tmp_path / "aif.png", aif)), cv2.IMREAD_UNCHANGED)
+    assert back.dtype == np.uint8 and back.shape == (30, 40)
+    np.testing.assert_array_equal(back, np.rint(aif).astype(np.uint8))
+    wide = aif * 100.0  # beyond 8 bit: scaled to the 16-bit range
+    back16 = cv2.imread(str(write_png(tmp_path / "wide.png", wide)), cv2.IMREAD_UNCHANGED)
+    assert back16.dtype == np.uint16 and back16.max() == 65535 and back16.min() == 0
+
+
+def test_false_colour_png_has_the_map_a_colour_bar_and_grey_invalid_points(tmp_path):
+    depth = depth_map()
+    img = cv2.imread(str(write_depth_png(tmp_path / "depth.png", depth, px_um=0.69)))
+    assert img.shape[0] > depth.shape[0] and img.shape[1] > depth.shape[1] + 20  # bar and labels around it
+    # The map sits inside the canvas with its NaN block drawn mid-grey.
+    grey = np.all(img == 128, axis=2)
+    assert cv2.erode(grey.view(np.uint8), np.ones((4, 5), np.uint8)).sum() == 1  # exactly one 4x5 grey block
+    colours = img[~grey & ~np.all(img == 255, axis=2) & ~np.all(img == 0, axis=2)]
+    assert len(np.unique(colours.reshape(-1, 3), axis=0)) > 50  # a colour ramp, not a flat picture
+
+
+def test_false_colour_png_rejects_a_map_without_valid_points(tmp_path):
+    with pytest.raises(ValueError, match="no valid"):
+        write_depth_png(tmp_path / "x.png", np.full((10, 10), np.nan), px_um=1.0)
+    with pytest.raises(ValueError, match="px_um must be a positive number"):
+        write_depth_png(tmp_path / "x.png", depth_map(), px_um=-1.0)
+    with pytest.raises(ValueError, match="need vmin_um < vmax_um"):
+        write_depth_png(tmp_path / "x.png", depth_map(), px_um=1.0, vmin_um=5.0, vmax_um=5.0)
+
+
+def test_point_cloud_ply_is_binary_little_endian_with_xyz_in_micrometres_and_no_invalid_points(tmp_path):
+    depth = depth_map()
+    intensity = np.arange(depth.size, dtype=np.float32).reshape(depth.shape)
+    points, inten = depth_to_points(depth, px_um=0.69, intensity=intensity)
+    assert points.shape == (np.isfinite(depth).sum(), 3)
+    path = write_ply(tmp_path / "cloud.ply", points, inten)
+    ply = plyfile.PlyData.read(str(path))
+    assert ply.text is False and ply.byte_order == "<"
+    assert path.read_bytes().startswith(b"ply\nformat binary_little_endian 1.0\n")
+    v = ply["vertex"]
+    assert [p.name for p in v.properties] == ["x", "y", "z", "intensity", "red", "green", "blue"]
+    assert v.count == np.isfinite(depth).sum()
+    rows, cols = np.nonzero(np.isfinite(depth))
+    np.testing.assert_allclose(v["x"], cols * 0.69, rtol=1e-6)
+    np.testing.assert_allclose(v["y"], rows * 0.69, rtol=1e-6)
+    np.testing.assert_allclose(v["z"], depth[rows, cols], rtol=1e-6)
+    np.testing.assert_array_equal(v["intensity"], intensity[rows, cols])
+    assert v["red"].max() == 255 and v["red"].min() == 0
+
+
+def test_ply_rejects_bad_points(tmp_path):
+    with pytest.raises(ValueError, match=r"points_um must be \(N, 3\)"):
+        write_ply(tmp_path / "x.ply", np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        write_ply(tmp_path / "x.ply", np.full((4, 3), np.nan))
+    with pytest.raises(ValueError, match=r"intensity must be \(4,\)"):
+        write_ply(tmp_path / "x.ply", np.zeros((4, 3)), np.zeros(3))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_dense_and_edge_results_export_end_to_end(tmp_path):
+    rng = np.random.default_rng(0)
+    z = np.arange(8) * 2.0
+    base = cv2.GaussianBlur(rng.random((48, 48)).astype(np.float32), (0, 0), 1.0) * 200 + 20
+    stack = np.stack([cv2.GaussianBlur(base, (0, 0), 0.5 + 0.4 * abs(zk - 7.0)) for zk in z]).astype(np.uint8)
+    dense = shape_from_focus(stack, z)
+    edges = edge_from_focus(stack, z)
+    write_tiff(tmp_path / "depth.tif", dense.depth_um, unit="um")
+    write_tiff(tmp_path / "confidence.tif", dense.confidence)
+    write_png(tmp_path / "aif.png", dense.all_in_focus)
+    write_depth_png(tmp_path / "depth.png", dense.depth_um, px_um=0.69)
+    write_ply(tmp_path / "dense.ply", *depth_to_points(dense.depth_um, 0.69, dense.all_in_focus))
+    write_ply(tmp_path / "edges.ply", *depth_to_points(edges.depth_um, 0.69, edges.mean_image))
+    assert plyfile.PlyData.read(str(tmp_path / "edges.ply"))["vertex"].count == edges.z_um.size
+    assert plyfile.PlyData.read(str(tmp_path / "dense.ply"))["vertex"].count == dense.valid.sum()
