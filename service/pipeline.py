@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from api_schemas import ProcessingOptions, Region
+from drivers.config import CalibrationConfig
 from drivers.errors import DeviceError
 from drivers.instrument import Instrument
 from processing import export
@@ -72,10 +73,14 @@ class Pipeline:
         Where the result files go.
     info
         The job's :func:`run_info`, copied into ``report.json``.
+    calibration
+        The instrument's height calibration, applied to the stage positions (``z_scale * z + z_offset_um``), so
+        every height result is calibrated; ``None`` for heights given by the client (an uploaded stack).
     """
 
     def __init__(self, outputs: list[str], options: ProcessingOptions, px_um: float, results_dir: Path,
-                 info: dict) -> None:
+                 info: dict, calibration: CalibrationConfig | None = None) -> None:
+        self.calibration = calibration
         self.outputs = list(outputs)
         self.options = options
         self.px_um = px_um
@@ -89,6 +94,8 @@ class Pipeline:
         started = time.perf_counter()
         if self._first_slice_at is None:
             self._first_slice_at = started
+        if self.calibration is not None:
+            z_um = self.calibration.z_scale * z_um + self.calibration.z_offset_um
         self._accumulator.add(image, z_um)
         self._processing_s += time.perf_counter() - started
 
@@ -96,12 +103,15 @@ class Pipeline:
         """Finish processing and write the result files; returns them for the results listing."""
         started = time.perf_counter()
         z = self._accumulator.z_um
-        summary: dict = {"slices": int(z.size), "z_range_um": [float(z.min()), float(z.max())], "px_um": self.px_um}
+        summary: dict = {"slices": int(z.size), "z_range_um": [float(z.min()), float(z.max())], "px_um": self.px_um,
+                         "calibration": None if self.calibration is None else self.calibration.model_dump()}
         written: list[tuple[str, str]] = []
         if "sff" in self.outputs:
             dense = self._accumulator.result()
             summary["sff"] = _dense_summary(dense)
             written += self._write_dense(dense)
+            if not dense.valid.any():
+                warn("no point could be measured (no texture in focus?): depth.png and points.ply were not written")
             if self.options.step_height is not None:
                 summary["step_height"] = _step_height(dense.depth_um, self.options, warn)
         elif self.options.step_height is not None:

@@ -24,6 +24,7 @@ import numpy as np
 from pydantic import TypeAdapter
 
 from api_schemas import HARDWARE_KINDS, JobSpec, ProcessSpec, ReprocessSpec, ZSweepSpec, z_positions
+from drivers.config import CalibrationConfig
 from drivers.errors import DeviceError
 from drivers.instrument import EmergencyStopped, Instrument
 from service.acquire import JobCancelled, RawWriter, acquire_zsweep, read_raw
@@ -155,15 +156,20 @@ class JobQueue:
     def _run(self, context: JobContext) -> None:
         spec = SPEC.validate_python(context.job.spec)
         job_dir = self.data.job(context.id)
+        # Stage positions are calibrated (a reprocess with the calibration the raw data was taken with, so it
+        # reproduces); the heights of an uploaded stack are the client's own.
         if isinstance(spec, ReprocessSpec):
             source = json.loads((self.data.job(spec.job) / "job.json").read_text(encoding="utf-8"))
             px_um = float(source["px_um"])
+            calibration = CalibrationConfig.model_validate(source["instrument"]["config"]["calibration"])
+        elif isinstance(spec, ProcessSpec):
+            px_um, calibration = spec.px_um or self.instrument.config.optics.px_um, None
         else:
-            px_um = getattr(spec, "px_um", None) or self.instrument.config.optics.px_um
+            px_um, calibration = self.instrument.config.optics.px_um, self.instrument.config.calibration
         info = run_info(context.job, px_um, self.instrument)
         write_json(job_dir / "job.json", info)
         try:
-            pipeline = Pipeline(spec.outputs, spec.processing, px_um, job_dir / "results", info)
+            pipeline = Pipeline(spec.outputs, spec.processing, px_um, job_dir / "results", info, calibration)
         except ValueError as exc:
             context.finish("failed", f"processing options: {exc}")
             return

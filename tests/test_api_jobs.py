@@ -119,6 +119,11 @@ BAD_REQUESTS = [
      "processing.window_px: must be odd, got 4"),
     ({"kind": "zsweep", "z_um": [0, 1, 2], "processing": {"eff_lower": 0.9, "eff_upper": 0.5}},
      "processing: eff_lower (0.9) must be below eff_upper (0.5)"),
+    ({"kind": "zsweep", "z_um": [0, 1, 2], "processing": {"step_height": {
+        "reference": {"x": 0, "y": 0, "width": 10, "height": 10},
+        "measure": {"x": 150, "y": 0, "width": 20, "height": 10}}}},
+     "processing.step_height.measure: region {'x': 150, 'y': 0, 'width': 20, 'height': 10} extends beyond the "
+     "160x120 image"),
     ({"kind": "zsweep", "z_um": [0, 1, 2], "exposure": 5}, "exposure: Extra inputs are not permitted"),
     ({"kind": "process", "upload": "u_000000000000", "z_um": [0, 1, 2]}, "upload: no upload 'u_000000000000'"),
     ({"kind": "reprocess", "job": "j_000000000000"}, "job: no Z-sweep job 'j_000000000000'"),
@@ -237,6 +242,15 @@ def test_cancel_queued_and_running_jobs(client, server):
     with pytest.raises(ApiError) as info:
         client.cancel(long.id)
     assert info.value.status == 409 and info.value.detail == f"job_id: job {long.id} has already cancelled"
+
+
+def test_processing_overlaps_the_next_acquisition(client):
+    first = client.submit({"kind": "zsweep", "z_um": SWEEP, "outputs": ["sff", "eff"]})
+    second = client.submit({"kind": "zsweep", "z_um": [0, 2, 4]})
+    first, second = client.wait(first.id), client.wait(second.id)
+    assert first.state == second.state == "succeeded"
+    # The second sweep had the hardware while the first one's results were still being computed and written.
+    assert second.started_at < first.finished_at
 
 
 def test_listing_filters_by_state_and_pages(client):

@@ -52,9 +52,21 @@ def _get(svc: Service, job_id: str) -> JobRecord:
     return job
 
 
+def _check_regions(spec: ZSweepSpec | ProcessSpec, width: int, height: int) -> None:
+    regions = spec.processing.step_height
+    for name in ("reference", "measure"):
+        region = getattr(regions, name) if regions is not None else None
+        if region is not None and (region.x + region.width > width or region.y + region.height > height):
+            raise ApiError(422, f"region {region.model_dump()} extends beyond the {width}x{height} image",
+                           field=f"processing.step_height.{name}")
+
+
 def _check_feasible(svc: Service, spec: ZSweepSpec | ProcessSpec | ReprocessSpec) -> None:
-    """What the schema cannot know: the stage's travel, the light's channels, the upload's slices, the raw data."""
+    """What the schema cannot know: the stage's travel, the light's channels, the image size, the upload's
+    slices, the raw data."""
     if isinstance(spec, ZSweepSpec):
+        roi = svc.instrument.camera.settings().roi
+        _check_regions(spec, roi.width, roi.height)
         low, high = svc.instrument.stage.travel_um()
         outside = [z for z in z_positions(spec.z_um) if not low <= z <= high]
         if outside:
@@ -69,6 +81,7 @@ def _check_feasible(svc: Service, spec: ZSweepSpec | ProcessSpec | ReprocessSpec
         upload = svc.store.upload(spec.upload)
         if upload is None:
             raise ApiError(422, f"no upload {spec.upload!r}", field="upload")
+        _check_regions(spec, upload.shape[2], upload.shape[1])
         count = len(z_positions(spec.z_um))
         if count != upload.shape[0]:
             raise ApiError(422, f"{count} heights given for an upload of {upload.shape[0]} slices", field="z_um")
