@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from drivers.sim._validate import check_na, check_positive
-from drivers.sim.optics import Z_REUSE_UM, DefocusRenderer, MicroscopeOptics, vignetting_map
+from drivers.sim._validate import check_positive
+from drivers.sim.optics import Z_REUSE_UM, DefocusRenderer, MicroscopeOptics, Objective, vignetting_map
 from drivers.sim.surfaces import Surface
 
 PACKINGS = ("rectangular", "hexagonal")
@@ -45,14 +45,14 @@ _EDGE_PX = 1.5  # soft edge of an EI's pupil image
 
 
 @dataclass(frozen=True)
-class MlaOptics:
+class MlaOptics(Objective):
     """Objective plus micro-lens array. Defaults: seed 001, Table 1 (3.45 µm pixels, 150 µm pitch, f = 5.6 mm).
 
     Parameters
     ----------
-    na, magnification, sensor_pixel_um, wavelength_um
-        Objective and sensor, as in :class:`~drivers.sim.optics.MicroscopeOptics`; ``px_um`` (the object grid a
-        surface is sampled on) is ``sensor_pixel_um / magnification``.
+    na, magnification, sensor_pixel_um, wavelength_um, vignetting
+        The :class:`~drivers.sim.optics.Objective` and sensor; the objective's vignetting shapes the white image
+        and every frame alike.
     pitch_um
         Lenslet pitch.
     focal_length_um
@@ -68,15 +68,8 @@ class MlaOptics:
         Displacement (x, y) of the lenslet grid from the sensor centre, in pixels.
     fill_factor
         Diameter of each EI's illuminated disc relative to the pitch.
-    vignetting
-        Relative irradiance the objective loses at the sensor corners (0 = none), quadratic in radius; it shapes
-        the white image and every frame alike.
     """
 
-    na: float = 0.28
-    magnification: float = 5.0
-    sensor_pixel_um: float = 3.45
-    wavelength_um: float = 0.55
     pitch_um: float = 150.0
     focal_length_um: float = 5600.0
     image_distance_um: float = 16800.0
@@ -84,11 +77,10 @@ class MlaOptics:
     rotation_deg: float = 0.0
     offset_px: tuple[float, float] = (0.0, 0.0)
     fill_factor: float = 0.95
-    vignetting: float = 0.0
 
     def __post_init__(self) -> None:
-        check_na(self.na)
-        for name in ("magnification", "sensor_pixel_um", "wavelength_um", "pitch_um", "focal_length_um"):
+        super().__post_init__()
+        for name in ("pitch_um", "focal_length_um"):
             check_positive(name, getattr(self, name))
         if not (np.isfinite(self.image_distance_um) and self.image_distance_um > self.focal_length_um):
             raise ValueError(f"image_distance_um must exceed focal_length_um ({self.focal_length_um}) for the "
@@ -99,14 +91,8 @@ class MlaOptics:
             raise ValueError(f"rotation_deg must be within ±45°, got {self.rotation_deg!r}")
         if not 0.0 < self.fill_factor <= 1.0:
             raise ValueError(f"fill_factor must be in (0, 1], got {self.fill_factor!r}")
-        if not 0.0 <= self.vignetting < 1.0:
-            raise ValueError(f"vignetting must be in [0, 1), got {self.vignetting!r}")
         if self.pitch_px < 4:
             raise ValueError(f"pitch_um ({self.pitch_um}) must span at least 4 sensor pixels")
-
-    @property
-    def px_um(self) -> float:
-        return self.sensor_pixel_um / self.magnification
 
     @property
     def pitch_px(self) -> float:

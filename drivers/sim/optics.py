@@ -37,8 +37,8 @@ Z_REUSE_UM = 0.05
 
 
 @dataclass(frozen=True)
-class MicroscopeOptics:
-    """Imaging optics of the focus-variation head.
+class Objective:
+    """Objective and sensor, shared by both heads.
 
     Parameters
     ----------
@@ -48,11 +48,11 @@ class MicroscopeOptics:
         Lateral magnification onto the sensor.
     sensor_pixel_um
         Sensor pixel pitch (3.45 µm, seed 001 Table 1). Object-side pixel: ``px_um = sensor_pixel_um /
-        magnification`` (0.69 µm at the defaults).
+        magnification`` (0.69 µm at the defaults): the grid a surface is sampled on.
     wavelength_um
         Illumination centre wavelength.
     vignetting
-        Relative irradiance lost at the image corners (0 = none), falling off as the squared radius.
+        Relative irradiance lost at the sensor corners (0 = none), falling off as the squared radius.
     """
 
     na: float = 0.28
@@ -71,6 +71,11 @@ class MicroscopeOptics:
     @property
     def px_um(self) -> float:
         return self.sensor_pixel_um / self.magnification
+
+
+@dataclass(frozen=True)
+class MicroscopeOptics(Objective):
+    """Imaging optics of the focus-variation head: the :class:`Objective` alone (its parameters)."""
 
     @property
     def diffraction_sigma_um(self) -> float:
