@@ -96,7 +96,8 @@ class Instrument:
             from drivers.sim import world_from_config
 
             simulator = world_from_config(config.optics, config.simulator)
-            camera = SimulatedCamera(simulator, z_source=stage.position_um, illumination=_illumination_of(light))
+            camera = SimulatedCamera(simulator, z_source=stage.position_um, illumination=_illumination_of(light),
+                                     timeout_s=config.camera.timeout_s)
         return cls(config, camera, stage, light, simulator)
 
     # -- lifecycle -------------------------------------------------------------------------------------------
