@@ -136,8 +136,6 @@ def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, u
     else:
         check_stack(stack)
         z = check_z(z_um, stack.shape[0])
-        if stack.dtype.kind == "f" and not np.isfinite(stack).all():
-            raise ValueError("stack contains NaN or infinite values")
         mean_image = (_stack_sum(stack) * (1.0 / z.size)).astype(np.float32)
         edges, magnitude, thresholds = _detect_edges(mean_image, upper, lower)
         flat = np.flatnonzero(edges)

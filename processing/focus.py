@@ -37,16 +37,18 @@ def intensity_scale(dtype: np.dtype) -> float:
     return 1.0
 
 
-def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
-    """Return ``image`` if it is a 2-D uint8/uint16/float array, else raise ``ValueError`` naming ``name``."""
+def check_image(image: np.ndarray, name: str = "image", ndim: int = 2) -> np.ndarray:
+    """Return ``image`` if it is a finite uint8/uint16/float array of ``ndim`` dimensions, (H, W) or (K, H, W),
+    with slices of at least 3x3 pixels; else raise ``ValueError`` naming ``name`` and the problem."""
     if not isinstance(image, np.ndarray):
         raise ValueError(f"{name} must be a numpy array, got {type(image).__name__}")
-    if image.ndim != 2:
-        raise ValueError(f"{name} must be 2-D (H, W), got shape {image.shape}")
+    if image.ndim != ndim:
+        layout = "(H, W)" if ndim == 2 else "(K, H, W)"
+        raise ValueError(f"{name} must be {ndim}-D {layout}, got shape {image.shape}")
     if image.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
         raise ValueError(f"{name} dtype must be uint8, uint16, float32 or float64, got {image.dtype}")
-    if image.shape[0] < 3 or image.shape[1] < 3:
-        raise ValueError(f"{name} must be at least 3x3 pixels, got shape {image.shape}")
+    if image.shape[-2] < 3 or image.shape[-1] < 3:
+        raise ValueError(f"{name} slices must be at least 3x3 pixels, got shape {image.shape}")
     if image.dtype.kind == "f" and not np.isfinite(image).all():
         raise ValueError(f"{name} contains NaN or infinite values")
     return image

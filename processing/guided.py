@@ -97,7 +97,9 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps,
     support = w > 0
     # Filtering the offset from a reference value keeps the float32 covariance E[Ip] - E[I]E[p] from cancelling
     # when depths sit far from zero (stage coordinates of several mm).
-    ref = np.float32(np.median(src[support])) if support.any() else np.float32(0.0)
+    # (The median of every 4th row and column is as good a reference as the full one, at a sixteenth the cost.)
+    sample = src[::4, ::4][support[::4, ::4]]
+    ref = np.float32(np.median(sample)) if sample.size else np.float32(0.0)
     p = np.where(support, src - ref, 0.0).astype(np.float32)
 
     if subsample == 1:

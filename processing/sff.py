@@ -74,16 +74,8 @@ def check_z(z_um: Any, n_slices: int | None = None) -> np.ndarray:
 
 
 def check_stack(stack: Any) -> np.ndarray:
-    """Validate a (K, H, W) uint8/uint16/float stack; return it unchanged."""
-    if not isinstance(stack, np.ndarray):
-        raise ValueError(f"stack must be a numpy array, got {type(stack).__name__}")
-    if stack.ndim != 3:
-        raise ValueError(f"stack must be 3-D (K, H, W), got shape {stack.shape}")
-    if stack.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
-        raise ValueError(f"stack dtype must be uint8, uint16, float32 or float64, got {stack.dtype}")
-    if stack.shape[1] < 3 or stack.shape[2] < 3:
-        raise ValueError(f"stack slices must be at least 3x3 pixels, got shape {stack.shape}")
-    return stack
+    """Validate a finite (K, H, W) uint8/uint16/float stack; return it unchanged."""
+    return check_image(stack, "stack", 3)
 
 
 def peak_offset(u_lo, u_hi, e_lo, e_hi):
@@ -137,7 +129,6 @@ def locate_peak(index: np.ndarray, best: np.ndarray, around: dict[int, np.ndarra
     # coordinates far from zero.
     k = np.arange(K)
     kc = np.clip(k, 1, K - 2)
-    interior_t = (k > 0) & (k < K - 1)
     # The wider +-step pair where both neighbours exist, else +-1 (Pertuz's toolbox clamps instead, which would
     # fit on the wrong side of the peak near the sweep ends).
     wide_t = (k >= s) & (k <= K - 1 - s)
@@ -147,8 +138,11 @@ def locate_peak(index: np.ndarray, best: np.ndarray, around: dict[int, np.ndarra
     tables = dict(z0=z0_t, u_lo=zr[np.clip(kc - d_t, 0, K - 1)] - z0_t, u_hi=zr[np.clip(kc + d_t, 0, K - 1)] - z0_t,
                   step_hi=zr[kc + 1] - z0_t, step_lo=z0_t - zr[kc - 1])
     idx = index.astype(np.intp)
-    at = {name: np.take(t.astype(np.float32), idx) for name, t in tables.items()}
-    interior = np.take(interior_t, idx)
+    # A table that is the same for every slice (the spacings of a uniform sweep) is used as a scalar, which
+    # spares a whole-frame gather and keeps the arithmetic the same for every pixel.
+    at = {name: np.float32(t[0]) if name != "z0" and (t == t[0]).all() else np.take(t.astype(np.float32), idx)
+          for name, t in tables.items()}
+    interior = (index > 0) & (index < K - 1)
     z_ref = np.float32(z[0])
     if interpolation == "none":
         return np.where(interior, at["z0"] + z_ref, np.nan).astype(np.float32), np.zeros(idx.shape), interior
@@ -167,7 +161,10 @@ def locate_peak(index: np.ndarray, best: np.ndarray, around: dict[int, np.ndarra
     ok &= interior
     # Fractional slice offset of the peak, towards the +1 or -1 neighbour, for the intensity blend.
     with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.where(off * at["step_hi"] >= 0, off / at["step_hi"], off / at["step_lo"])
+        if np.ndim(at["step_hi"]) == 0 and at["step_hi"] == at["step_lo"]:
+            frac = off / at["step_hi"]
+        else:
+            frac = np.where(off * at["step_hi"] >= 0, off / at["step_hi"], off / at["step_lo"])
     frac = np.clip(np.nan_to_num(frac, copy=False), -1.0, 1.0, out=frac)
     depth = np.where(ok, at["z0"] + off + z_ref, np.nan).astype(np.float32)
     return depth, frac, ok
@@ -539,8 +536,6 @@ def shape_from_focus(stack: np.ndarray, z_um: Any, **options: Any) -> FocusResul
     """
     check_stack(stack)
     z = check_z(z_um, stack.shape[0])
-    if stack.dtype.kind == "f" and not np.isfinite(stack).all():
-        raise ValueError("stack contains NaN or infinite values")
     acc = FocusAccumulator(**options)
     feed(acc, stack, z)
     return acc.result()
