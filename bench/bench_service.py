@@ -31,6 +31,8 @@ from drivers.instrument import Instrument  # noqa: E402
 from service.client import Client  # noqa: E402
 from tests.test_api_support import ServerProcess  # noqa: E402
 
+from benchdoc import write_section as _write_section  # noqa: E402  (bench_sim, bench_superres import it from here)
+
 CONFIG = """
 name = "benchmark head"
 [camera]
@@ -127,21 +129,6 @@ def main() -> None:
     print(text)
     if not args.no_write:
         _write_section(REPO / "docs" / "benchmarks.md", text)
-
-
-def _write_section(path: Path, section: str) -> None:
-    """Replace this benchmark's section of the shared file, keeping the others."""
-    existing = path.read_text(encoding="utf-8") if path.exists() else "# Benchmarks\n\n"
-    heading = section.split("\n", 1)[0]
-    start = existing.find(heading)
-    if start < 0:
-        updated = existing.rstrip("\n") + "\n\n" + section
-    else:
-        end = existing.find("\n## ", start + len(heading))
-        updated = existing[:start] + section + ("" if end < 0 else existing[end + 1:])
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text(updated, encoding="utf-8")
-    tmp.replace(path)
 
 
 if __name__ == "__main__":

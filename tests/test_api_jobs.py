@@ -277,11 +277,11 @@ def test_process_job_on_an_uploaded_tiff(client, tmp_path):
     tifffile.imwrite(path, stack.stack)
     upload = client.upload(path)
     assert upload.format == "tiff" and upload.shape == [15, 96, 128] and upload.dtype == "uint8"
-    job = client.submit({"kind": "process", "upload": upload.id, "z_um": stack.z_um.tolist(),
-                         "px_um": stack.px_um, "outputs": ["sff"]})
-    job = client.wait(job.id)
-    assert job.state == "succeeded", job.error
-    depth = tifffile.imread(client.download(job.id, "depth.tiff", tmp_path / "depth.tiff"))
+    job = client.run({"kind": "process", "upload": upload.id, "z_um": stack.z_um.tolist(), "px_um": stack.px_um,
+                      "outputs": ["sff"]}, tmp_path / "out")
+    assert job.state == "succeeded"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(r.name for r in client.results(job.id).items)
+    depth = tifffile.imread(tmp_path / "out" / "depth.tiff")
     valid = np.isfinite(depth)
     assert valid.mean() > 0.75  # 0.83 measured: the cap's steep rim is dropped as low-confidence
     assert np.sqrt(np.mean((depth[valid] - stack.height_um[valid]) ** 2)) < 0.25 * 2.0
@@ -301,6 +301,10 @@ def test_upload_validation(client, server, tmp_path):
         with pytest.raises(ApiError) as info:
             client.upload(path)
         assert info.value.status == 422 and info.value.detail == detail
+    with server.http() as http:
+        chunked = http.post("/api/v1/uploads", content=iter([b"--x\r\n"]),
+                            headers={"Content-Type": "multipart/form-data; boundary=x"})
+    assert chunked.status_code == 411 and _error(chunked) == "file: uploads must declare their Content-Length"
     big = tmp_path / "big.npy"
     np.save(big, np.zeros((5, 1024, 1024), np.uint8))
     with pytest.raises(ApiError) as info:
