@@ -93,9 +93,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--write", action="store_true", help="update the focus section of docs/benchmarks.md")
     args = parser.parse_args(argv)
 
+    load = os.getloadavg()[0]
     fs = make_stack()
     stack, z = fs.stack, fs.z_um
-    frame_mib = stack[0].nbytes / 2**20
+    frame_mib = stack[0].size * 4 / 2**20  # one float32 frame
     rows = []
     t_tb, m_tb = timed(lambda: textbook_shape_from_focus(stack, z), args.repeats)
     rows.append(("textbook SFF (9x9, full volume argmax, Gaussian)", t_tb, m_tb))
@@ -111,12 +112,15 @@ def main(argv: list[str] | None = None) -> int:
         SECTION_START,
         "## Z-sweep metrology (shape from focus, edge from focus)",
         "",
-        f"Command: `.venv/bin/python bench/bench_focus.py --write` (median of {args.repeats} runs).",
+        f"Command: `.venv/bin/python bench/bench_focus.py --write` (median of {args.repeats} runs, "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}).",
         f"Stack: {stack.shape[0]} x {stack.shape[1]} x {stack.shape[2]} uint8 (seed 002's size), simulator "
         f"truncated pyramids. Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"OpenCV {cv2.__version__}, numpy {np.__version__}. One frame is {frame_mib:.2f} MiB.",
+        f"OpenCV {cv2.__version__}, numpy {np.__version__}, load average {load:.1f} at the start "
+        f"(other work on the machine slows every row alike; compare ratios). A float32 frame is "
+        f"{frame_mib:.2f} MiB.",
         "",
-        "| what | time (s) | vs textbook | peak traced memory (MiB) | in frames |",
+        "| what | time (s) | vs textbook | peak traced memory (MiB) | in float32 frames |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
     for name, t, m in rows:

@@ -161,8 +161,11 @@ def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, u
 def _stack_sum(stack: np.ndarray) -> np.ndarray:
     """Sum over the slices as float64, exact for integer stacks: the value the accumulator's float64 running sum
     reaches, so batch and accumulator agree on the mean image."""
-    if stack.dtype.kind == "u":
-        return stack.sum(axis=0, dtype=np.uint32 if stack.dtype == np.uint8 else np.uint64).astype(np.float64)
+    if stack.dtype == np.uint8:
+        # uint16 holds 257 slices of 255 and sums three times faster than uint32
+        return stack.sum(axis=0, dtype=np.uint16 if stack.shape[0] <= 257 else np.uint32).astype(np.float64)
+    if stack.dtype == np.uint16:
+        return stack.sum(axis=0, dtype=np.uint64).astype(np.float64)
     total = np.zeros(stack.shape[1:], np.float64)
     for image in stack:
         cv2.accumulate(image, total)

@@ -1,9 +1,11 @@
 """Shape from focus: a dense height map from a Z-sweep, batch or one slice at a time.
 
 Pipeline (seed 000 Sect. III-D, seed 001 Sect. 2): focus measure of every slice, box aggregation, winner-take-all
-over the slices, sub-step interpolation of the peak, all-in-focus image at the interpolated peak, guided filtering
-of the depth guided by the all-in-focus image and weighted by the confidence, removal of outliers (points that
-stand off the locally continuous surface) and of points whose focus curve has no usable peak.
+over the slices, sub-step interpolation of the peak, all-in-focus image at the interpolated peak, a confidence
+from the peakedness of the focus curve; then removal of outliers (points that stand off the locally continuous
+surface) and of the points next to depth discontinuities, and guided filtering of the depth, guided by the
+all-in-focus image (and the pixel coordinates) and weighted by the confidence. Points without a usable focus
+peak are NaN.
 
 The accumulator keeps, per pixel, only the running maximum and the focus values and intensities of the slices
 next to it, so memory is a few frames whatever the number of slices, and the batch call is the accumulator fed
@@ -35,6 +37,7 @@ from processing.focus import MEASURES, check_image, check_window, focus_measure
 from processing.guided import guided_filter
 
 INTERPOLATIONS = ("gaussian", "quadratic", "none")
+MAX_SLICES = int(np.iinfo(np.uint16).max)
 
 # Focus values are floored here before the logarithm of the Gaussian fit: a perfectly flat, noiseless region has
 # a focus of exactly 0, whose log would turn the fit into inf - inf.
@@ -62,6 +65,8 @@ def check_z(z_um: Any, n_slices: int | None = None) -> np.ndarray:
         raise ValueError(f"z_um has {z.size} heights but the stack has {n_slices} slices (K mismatch)")
     if z.size < 3:
         raise ValueError(f"need at least 3 slices to locate a focus peak, got {z.size}")
+    if z.size > MAX_SLICES:
+        raise ValueError(f"a sweep holds at most {MAX_SLICES} slices (the slice index is uint16), got {z.size}")
     if not np.isfinite(z).all():
         raise ValueError("z_um contains NaN or infinite heights")
     dz = np.diff(z)
@@ -366,6 +371,8 @@ class FocusAccumulator:
         if self._shape is not None and (image.shape != self._shape or image.dtype != self._dtype):
             raise ValueError(f"slice {len(self._z)} is {image.shape} {image.dtype}, the sweep started with "
                              f"{self._shape} {self._dtype}")
+        if len(self._z) >= MAX_SLICES:
+            raise ValueError(f"a sweep holds at most {MAX_SLICES} slices (the slice index is uint16)")
         if self._z:
             if z in self._z:
                 raise ValueError(f"z_um {z} µm repeats the height of slice {self._z.index(z)}")

@@ -69,7 +69,7 @@ def _shift_and_add(stack: np.ndarray, shifts: np.ndarray, scale: int) -> np.ndar
 
 
 def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.3, data_norm: str = "l1",
-                      lambda_btv: float = 0.03, alpha: float = 0.7, btv_radius: int = 2, n_iter: int = 30,
+                      lambda_btv: float = 0.05, alpha: float = 0.7, btv_radius: int = 2, n_iter: int = 30,
                       device: str | torch.device | None = None) -> np.ndarray:
     """Robust maximum-a-posteriori super-resolution with an explicit forward model and bilateral TV prior.
 
