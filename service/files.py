@@ -14,6 +14,7 @@ leaves a half-written file under a final name.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -66,6 +67,29 @@ def sha256_of(path: Path) -> str:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+class DataDirInUse(ValueError):
+    """Another ``omm3d serve`` runs on the same data directory (two would run each other's jobs)."""
+
+
+def lock_data_dir(root: str | Path) -> int:
+    """Take the data directory for this process (until it exits); returns the lock's file descriptor.
+
+    Raises :class:`DataDirInUse` naming the other process when it is already taken.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    fd = os.open(root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        other = os.read(fd, 32).decode("ascii", errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise DataDirInUse(f"data_dir: {root} is in use by another omm3d serve (pid {other})") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, str(os.getpid()).encode("ascii"))
+    return fd
 
 
 class DataDir:

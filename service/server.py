@@ -10,6 +10,7 @@ from drivers.config import load_config
 from drivers.instrument import Instrument
 from service.app import DEFAULT_MAX_UPLOAD_BYTES, create_app
 from service.auth import issue_key
+from service.files import lock_data_dir
 from service.store import Store
 
 STARTUP_KEY_LABEL = "startup"
@@ -20,10 +21,13 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
           log_level: str = "info") -> None:
     """Serve until interrupted. Prints the URL and, with ``startup_key``, a fresh admin key.
 
+    Raises :class:`service.files.DataDirInUse` (a ``ValueError``) if another server runs on ``data_dir``.
+
     The startup key replaces the one printed at the previous start (that one is revoked), so restarts do not pile
     up admin keys; on an instrument PC whose log is kept, pass ``startup_key=False`` and create keys with
     ``omm3d keys create``.
     """
+    lock_data_dir(data_dir)  # held until the process exits
     instrument = Instrument.from_config(load_config(config_path))
     key = _rotate_startup_key(data_dir) if startup_key else None
     app = create_app(instrument, data_dir, max_upload_bytes=max_upload_bytes)

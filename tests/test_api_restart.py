@@ -6,6 +6,7 @@ import json
 
 import httpx
 import numpy as np
+import pytest
 import tifffile
 
 from service.acquire import read_slices
@@ -25,6 +26,9 @@ def test_kill_mid_job_then_restart(tmp_path):
             queued = client.submit({"kind": "zsweep", "z_um": {"start": -4, "stop": 34, "step": 2}})
             # Well past the base level of the step (0 µm), so the frames kept measure it.
             wait_for(lambda: client.job(running.id).progress.done >= 18, 30, "the sweep to acquire")
+            # A second server on the same data would run (and interrupt) the same jobs: it refuses to start.
+            with pytest.raises(RuntimeError, match=r"data_dir: .* is in use by another omm3d serve \(pid \d+\)"):
+                ServerProcess(data, config).start()
     finally:
         first.kill()
 

@@ -86,10 +86,14 @@ class ServerProcess:
         threading.Thread(target=self._pump, args=(lines,), daemon=True).start()
         deadline = time.monotonic() + timeout_s
         while not self.key:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"server printed no key within {timeout_s} s:\n{self.log()}")
             try:
-                line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
+                line = lines.get(timeout=0.2)
             except queue.Empty:
-                raise RuntimeError(f"server printed no key within {timeout_s} s:\n{self.log()}") from None
+                if self.proc.poll() is not None and lines.empty():
+                    raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}") from None
+                continue
             if "admin API key" in line:
                 self.key = line.rsplit(" ", 1)[-1].strip()
         while time.monotonic() < deadline:
