@@ -89,11 +89,13 @@ class Pipeline:
         self._accumulator = FocusAccumulator(edges="eff" in self.outputs, **_options(options, _SFF_OPTIONS))
         self._processing_s = 0.0
         self._first_slice_at: float | None = None
+        self._last_slice_at = 0.0
 
     def add(self, image: np.ndarray, z_um: float) -> None:
         started = time.perf_counter()
         if self._first_slice_at is None:
             self._first_slice_at = started
+        self._last_slice_at = started
         if self.calibration is not None:
             z_um = self.calibration.z_scale * z_um + self.calibration.z_offset_um
         self._accumulator.add(image, z_um)
@@ -120,10 +122,12 @@ class Pipeline:
             summary["eff"], files = self._write_edges()
             written += files
         finish_s = time.perf_counter() - started
+        first = self._first_slice_at or started
         summary["timings_s"] = {
+            "first_to_last_slice": round(self._last_slice_at - first, 4),
             "processing_during_acquisition": round(self._processing_s, 4),
             "finish": round(finish_s, 4),
-            "first_slice_to_results": round(time.perf_counter() - (self._first_slice_at or started), 4),
+            "first_slice_to_results": round(time.perf_counter() - first, 4),
         }
         report = {"job": job_id, **summary, "options": self.options.model_dump(mode="json"), "run": self.info}
         write_json(self.results_dir / "report.json", report)

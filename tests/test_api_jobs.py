@@ -190,6 +190,8 @@ def test_zsweep_end_to_end_against_ground_truth(client, sweep, truth_um, tmp_pat
     assert report["run"]["instrument"]["config"]["simulator"]["surface"] == "step"
     assert report["run"]["software"]["numpy"] == np.__version__
     assert report["sff"]["valid_fraction"] == pytest.approx(valid.mean(), abs=1e-6)
+    timings = report["timings_s"]
+    assert 0 < timings["first_to_last_slice"] < timings["first_slice_to_results"]
 
 
 def test_raw_data_is_kept_with_settings_and_positions(server, sweep):
