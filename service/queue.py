@@ -68,9 +68,12 @@ class JobContext:
             state, error = "interrupted", "the service was stopped while the job was running; raw data is kept"
         if state == "succeeded":
             self.progress("done", self.job.total or 0, self.job.total or 0, 1.0)
-        self._queue.store.finish(self.id, state, error)
-        self._queue.publish(self.id, "state", error)
+        record = self._queue.store.finish(self.id, state, error)
         self._queue._forget(self.id)
+        if record.state == state:
+            self._queue.publish(self.id, "state", error)
+        # else the job had already ended (e.g. processing failed, then the acquisition saw the stop request):
+        # its first outcome stands and was announced then.
 
 
 class JobQueue:

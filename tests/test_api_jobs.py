@@ -322,6 +322,18 @@ def test_upload_validation(client, server, tmp_path):
     assert [p.name for p in (server.data_dir / "uploads").iterdir() if not any(p.glob("stack.*"))] == []
 
 
+def test_processing_failure_fails_the_job_with_the_reason(client, tmp_path):
+    stack = np.random.default_rng(0).random((4, 16, 16))
+    stack[2, 5, 5] = np.nan
+    path = tmp_path / "nan.npy"
+    np.save(path, stack)
+    job = client.wait(client.submit({"kind": "process", "upload": client.upload(path).id,
+                                     "z_um": [0, 1, 2, 3]}).id)
+    assert job.state == "failed"
+    assert job.error.startswith("processing failed: ") and "NaN" in job.error
+    assert client.results(job.id).items == []
+
+
 def test_reprocess_a_finished_sweep_with_new_options(client, sweep, tmp_path):
     source, _ = sweep
     job = client.wait(client.submit({"kind": "reprocess", "job": source.id, "outputs": ["sff"],
