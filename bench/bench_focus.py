@@ -6,10 +6,10 @@ Run from the repository root::
     .venv/bin/python bench/bench_focus.py --write    # and replaces the focus section of docs/benchmarks.md
 
 The stack is 35 x 576 x 768 uint8 (seed 002: 35 slices at 6 µm, 768 x 576 pixels), rendered by the simulator
-(truncated pyramids, procedural texture). Each timing is the median of several runs in this process; the
-baseline, a plain textbook implementation (Tenengrad, 9x9 box, ``argmax`` over the whole float focus volume,
-three-point Gaussian interpolation), runs in the same process, so the ratio holds whatever else the machine is
-doing. Peak memory is the largest block of Python/numpy allocations during one call (tracemalloc).
+(truncated pyramids, procedural texture). The baseline, a plain textbook implementation (Tenengrad, 9x9 box,
+``argmax`` over the whole float focus volume, three-point Gaussian interpolation), runs in the same rounds as
+the candidates, so the ratios hold whatever else the machine is doing. Peak memory is the largest total of
+Python/numpy allocations during one call (tracemalloc).
 """
 
 from __future__ import annotations
@@ -28,12 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.benchdoc import write_section  # noqa: E402
 from processing.eff import edge_from_focus  # noqa: E402
 from processing.sff import shape_from_focus  # noqa: E402
-
-SECTION_START = "<!-- focus:start -->"
-SECTION_END = "<!-- focus:end -->"
-
 
 def textbook_shape_from_focus(stack: np.ndarray, z_um: np.ndarray) -> np.ndarray:
     """The plain textbook pipeline, written the obvious way: the whole (K, H, W) float32 focus volume
@@ -72,19 +69,32 @@ def make_stack(shape=(576, 768), n_slices: int = 35, dz_um: float = 6.0):
     return render_focus_stack(surf, z, optics=optics, seed=0)
 
 
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """Median wall time (s) over ``repeats`` runs after one warm-up, and peak traced memory (MiB) of one run."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
+def peak_mib(fn) -> float:
+    """Peak traced memory (MiB) of one call."""
     tracemalloc.start()
     fn()
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    return statistics.median(times), peak / 2**20
+    return peak / 2**20
+
+
+def interleaved(candidates: dict, repeats: int) -> dict[str, tuple[float, float]]:
+    """Median time (s) of each candidate and median of its per-round ratio to the first candidate.
+
+    Every round runs all candidates back to back, so a burst of other work on the machine hits a round's
+    baseline and candidates alike; the per-round ratio is what the other processes disturb least.
+    """
+    for fn in candidates.values():
+        fn()  # warm-up
+    times = {name: [] for name in candidates}
+    for _ in range(repeats):
+        for name, fn in candidates.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    base = times[next(iter(candidates))]
+    return {name: (statistics.median(t), statistics.median(x / b for x, b in zip(t, base)))
+            for name, t in times.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,22 +107,19 @@ def main(argv: list[str] | None = None) -> int:
     fs = make_stack()
     stack, z = fs.stack, fs.z_um
     frame_mib = stack[0].size * 4 / 2**20  # one float32 frame
-    rows = []
-    t_tb, m_tb = timed(lambda: textbook_shape_from_focus(stack, z), args.repeats)
-    rows.append(("textbook SFF (9x9, full volume argmax, Gaussian)", t_tb, m_tb))
-    t_raw, m_raw = timed(lambda: shape_from_focus(stack, z, window=9, interp_step=1, refine=False,
-                                                  min_confidence=0.0), args.repeats)
-    rows.append(("shape_from_focus, textbook options (accumulator)", t_raw, m_raw))
-    t_sff, m_sff = timed(lambda: shape_from_focus(stack, z), args.repeats)
-    rows.append(("shape_from_focus, full pipeline (defaults)", t_sff, m_sff))
-    t_eff, m_eff = timed(lambda: edge_from_focus(stack, z), args.repeats)
-    rows.append(("edge_from_focus (defaults)", t_eff, m_eff))
-
+    candidates = {
+        "textbook SFF (9x9, full volume argmax, Gaussian)": lambda: textbook_shape_from_focus(stack, z),
+        "shape_from_focus, textbook options (accumulator)": lambda: shape_from_focus(
+            stack, z, window=9, interp_step=1, refine=False, min_confidence=0.0),
+        "shape_from_focus, full pipeline (defaults)": lambda: shape_from_focus(stack, z),
+        "edge_from_focus (defaults)": lambda: edge_from_focus(stack, z),
+    }
+    results = interleaved(candidates, args.repeats)
+    memory = {name: peak_mib(fn) for name, fn in candidates.items()}
     lines = [
-        SECTION_START,
         "## Z-sweep metrology (shape from focus, edge from focus)",
         "",
-        f"Command: `.venv/bin/python bench/bench_focus.py --write` (median of {args.repeats} runs, "
+        f"Command: `.venv/bin/python bench/bench_focus.py --write` ({args.repeats} interleaved rounds, "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}).",
         f"Stack: {stack.shape[0]} x {stack.shape[1]} x {stack.shape[2]} uint8 (seed 002's size), simulator "
         f"truncated pyramids. Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -120,32 +127,22 @@ def main(argv: list[str] | None = None) -> int:
         f"(other work on the machine slows every row alike; compare ratios). A float32 frame is "
         f"{frame_mib:.2f} MiB.",
         "",
-        "| what | time (s) | vs textbook | peak traced memory (MiB) | in float32 frames |",
+        "| what | median time (s) | median ratio to textbook | peak traced memory (MiB) | in float32 frames |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
-    for name, t, m in rows:
-        lines.append(f"| {name} | {t:.3f} | {t / t_tb:.2f} | {m:.1f} | {m / frame_mib:.0f} |")
+    for name, (t, ratio) in results.items():
+        m = memory[name]
+        lines.append(f"| {name} | {t:.3f} | {ratio:.2f} | {m:.1f} | {m / frame_mib:.0f} |")
     lines += [
         "",
         "Goals (issue 3): full dense pipeline <= 0.15 s, EFF <= 0.05 s on this 2-core machine. The peak memory of",
         "the streaming calls does not include the input stack (the caller's); the textbook's includes its",
         "K-slice float32 focus volume.",
-        SECTION_END,
     ]
     text = "\n".join(lines)
     print(text)
     if args.write:
-        doc = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
-        old = doc.read_text() if doc.exists() else "# Benchmarks\n"
-        if SECTION_START in old:
-            head, rest = old.split(SECTION_START, 1)
-            tail = rest.split(SECTION_END, 1)[1] if SECTION_END in rest else ""
-            new = head + text + tail
-        else:
-            new = old.rstrip("\n") + "\n\n" + text + "\n"
-        tmp = doc.with_suffix(".md.tmp")
-        tmp.write_text(new)
-        os.replace(tmp, doc)
+        write_section(Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md", text + "\n")
     return 0
 
 

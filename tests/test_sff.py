@@ -316,3 +316,13 @@ def test_accumulator_rejects_inconsistent_slices():
         acc.result()
     with pytest.raises(ValueError, match="no slices added yet"):
         FocusAccumulator().result()
+
+
+def test_processing_imports_nothing_else_of_omm3d():
+    import subprocess
+
+    code = ("import sys, processing.sff, processing.eff, processing.export, processing.guided, processing.focus; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'drivers', 'service', 'api_schemas'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parents[1], check=True)
+    assert out.stdout.strip() == "[]"
