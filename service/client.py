@@ -197,6 +197,10 @@ class Client:
     def create_key(self, role: str, label: str = "") -> NewApiKey:
         return self._model(NewApiKey, "POST", "/keys", json={"role": role, "label": label})
 
+    def me(self) -> ApiKey:
+        """The key this client uses: its id and role."""
+        return self._model(ApiKey, "GET", "/keys/me")
+
     def keys(self) -> list[ApiKey]:
         return [ApiKey.model_validate(k) for k in self.request("GET", "/keys").json()]
 

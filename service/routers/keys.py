@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Response
 from api_schemas import ApiKey, KeyCreate, NewApiKey
 from api_schemas.common import error_responses
 from service.auth import issue_key
-from service.deps import Service, admin, service
+from service.deps import Service, admin, service, viewer
 from service.errors import ApiError
 from service.store import KeyRecord, utc
 
@@ -24,6 +24,12 @@ def _resource(record: KeyRecord) -> ApiKey:
             responses=error_responses(401, 403))
 def list_keys(_: KeyRecord = Depends(admin), svc: Service = Depends(service)) -> list[ApiKey]:
     return [_resource(k) for k in svc.store.keys()]
+
+
+@router.get("/me", response_model=ApiKey, summary="The caller's own key (its role decides what it may do)",
+            responses=error_responses(401))
+def me(key: KeyRecord = Depends(viewer)) -> ApiKey:
+    return _resource(key)
 
 
 @router.post("", status_code=201, response_model=NewApiKey, summary="Create a key; its secret is shown once",
