@@ -111,8 +111,11 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps,
         f = int(subsample)
         pad = ((0, (-h) % f), (0, (-wd) % f))
         small = (wd // f + (pad[1][1] > 0), h // f + (pad[0][1] > 0))
-        down = lambda x: cv2.resize(np.pad(x, pad, mode="reflect") if pad[0][1] or pad[1][1] else x, small,  # noqa: E731
-                                    interpolation=cv2.INTER_AREA)
+
+        def down(x: np.ndarray) -> np.ndarray:
+            padded = np.pad(x, pad, mode="reflect") if pad[0][1] or pad[1][1] else x
+            return cv2.resize(padded, small, interpolation=cv2.INTER_AREA)
+
         w_s = down(w)
         with np.errstate(divide="ignore", invalid="ignore"):
             p_s = np.where(w_s > 0, down(w * p) / w_s, 0.0).astype(np.float32)

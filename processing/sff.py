@@ -449,10 +449,9 @@ def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarra
 
     Returns the refined depth (NaN where invalid) and the outlier mask.
     """
-    size = 2 * opts["guided_radius"] + 1
     weights = conf * valid
-    with np.errstate(divide="ignore", invalid="ignore"):
-        fill = box_mean(np.where(valid, raw, 0.0).astype(np.float32) * weights, size) / box_mean(weights, size)
+    with np.errstate(divide="ignore", invalid="ignore"):  # the fill's window is the median's
+        fill = box_mean(np.where(valid, raw, 0.0).astype(np.float32) * weights, 5) / box_mean(weights, 5)
     filled = np.where(valid | ~np.isfinite(fill), raw, fill).astype(np.float32)
     med = cv2.medianBlur(filled, 5)
     outliers = np.zeros(valid.shape, bool)

@@ -242,6 +242,13 @@ def test_fast_guided_filter_approximates_the_exact_one():
     assert np.sqrt(np.mean((fast - exact) ** 2)) < 0.1
 
 
+def test_fast_guided_filter_keeps_a_plane_on_a_grid_not_divisible_by_the_factor():
+    yy, xx = np.indices((101, 131), dtype=np.float32)
+    plane = 2.0 + 0.3 * xx - 0.1 * yy
+    out = guided_filter([xx, yy], plane, 8, 0.01, subsample=4)
+    assert out.shape == plane.shape and np.abs(out - plane).max() < 0.01
+
+
 def test_guided_filter_rejects_bad_arguments():
     g = np.zeros((10, 10), np.float32)
     with pytest.raises(ValueError, match="radius must be a positive integer"):
