@@ -222,18 +222,20 @@ _NMS_KERNELS = {name: np.array(k, np.uint8) for name, k in {
 def _non_maximum_suppression(mag: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     """Pixels whose magnitude is >= both neighbours along the gradient direction, quantised to 0/45/90/135
     degrees ([2]_). An exact tie keeps both pixels. The one-pixel border is never an edge: its Sobel values are
-    extrapolated.
+    extrapolated. (cv2 masks of 0/255 throughout: a few passes over uint8 instead of numpy's bool temporaries.)
     """
-    ax, ay = np.abs(gx), np.abs(gy)
-    horizontal = ay <= _TAN_22_5 * ax
-    vertical = ax <= _TAN_22_5 * ay
-    diag = ~(horizontal | vertical)
-    down_right = diag & ((gx > 0) == (gy > 0))  # gradient towards +x+y (rows grow downwards)
-    sectors = dict(horizontal=horizontal, vertical=vertical, down_right=down_right, up_right=diag & ~down_right)
-    neighbour_max = np.zeros_like(mag)
+    ax, ay = cv2.absdiff(gx, 0.0), cv2.absdiff(gy, 0.0)
+    horizontal = cv2.compare(ay, cv2.multiply(ax, float(_TAN_22_5)), cv2.CMP_LE)
+    vertical = cv2.compare(ax, cv2.multiply(ay, float(_TAN_22_5)), cv2.CMP_LE)
+    diag = cv2.bitwise_not(cv2.bitwise_or(horizontal, vertical))
+    same_sign = cv2.compare(cv2.multiply(gx, gy), 0.0, cv2.CMP_GT)  # gradient towards +x+y or -x-y
+    sectors = dict(horizontal=horizontal, vertical=vertical, down_right=cv2.bitwise_and(diag, same_sign),
+                   up_right=cv2.bitwise_and(diag, cv2.bitwise_not(same_sign)))
+    keep = np.zeros(mag.shape, np.uint8)
     for name, mask in sectors.items():
-        np.copyto(neighbour_max, cv2.dilate(mag, _NMS_KERNELS[name], borderType=cv2.BORDER_REPLICATE),
-                  where=mask)
-    keep = (mag >= neighbour_max) & (mag > 0)
-    keep[0, :] = keep[-1, :] = keep[:, 0] = keep[:, -1] = False
-    return keep
+        is_max = cv2.compare(mag, cv2.dilate(mag, _NMS_KERNELS[name], borderType=cv2.BORDER_REPLICATE),
+                             cv2.CMP_GE)
+        cv2.bitwise_or(keep, cv2.bitwise_and(is_max, mask), dst=keep)
+    cv2.bitwise_and(keep, cv2.compare(mag, 0.0, cv2.CMP_GT), dst=keep)
+    keep[0, :] = keep[-1, :] = keep[:, 0] = keep[:, -1] = 0
+    return keep > 0
