@@ -156,7 +156,7 @@ class ZSweepSpec(_SpecBase):
     gain_db: float | None = Field(None, ge=0, description="Analog gain, dB; the configured one if unset.")
     light: dict[str, Annotated[float, Field(ge=0, le=100)]] | None = Field(
         None, description="Intensity per LED channel, %, e.g. `{\"A\": 40}`; other channels off. "
-                          "Unset: the first channel at 50 %.")
+                          "Unset: the configuration's light.default_intensity_pct (A at 50 % by default).")
     settle_s: float | None = Field(None, ge=0, le=10, description="Extra wait after on-target, s; configured if unset.")
 
     model_config = {"json_schema_extra": {"examples": [

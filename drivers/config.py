@@ -74,11 +74,17 @@ class LightConfig(_Section):
     port: str | None = Field(None, description="pyserial URL of the LED controller.")
     baudrate: int = Field(57600, gt=0)
     timeout_s: float = Field(1.0, gt=0)
+    default_intensity_pct: dict[str, float] = Field(
+        {"A": 50.0}, description="Illumination of a measurement that does not name one (channel -> percent)."
+    )
 
     @model_validator(mode="after")
-    def _pe_needs_port(self) -> "LightConfig":
+    def _check(self) -> "LightConfig":
         if self.backend == "pe" and not self.port:
             raise ValueError("light.port: the pe backend needs a serial port or pyserial URL")
+        for channel, pct in self.default_intensity_pct.items():
+            if not 0.0 <= pct <= 100.0:
+                raise ValueError(f"light.default_intensity_pct.{channel}: {pct} is outside 0..100 %")
         return self
 
 
@@ -156,7 +162,9 @@ def load_config(path: str | Path | None) -> InstrumentConfig:
     try:
         return InstrumentConfig.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}" for err in exc.errors()
-        )
-        raise ConfigError(f"{path}: {problems}") from None
+        raise ConfigError(f"{path}: {validation_summary(exc)}") from None
+
+
+def validation_summary(exc: ValidationError) -> str:
+    """A pydantic error as one line, each problem as ``dotted.field: message``."""
+    return "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'value'}: {err['msg']}" for err in exc.errors())

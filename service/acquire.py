@@ -26,8 +26,6 @@ from service.files import atomic_path, write_json
 
 ACQUISITION_FILE = "acquisition.json"
 SLICES_FILE = "slices.jsonl"
-DEFAULT_LIGHT_PCT = 50.0
-"""Intensity of the light's first channel when a Z-sweep does not say (a sweep in the dark measures nothing)."""
 
 
 class JobCancelled(Exception):
@@ -121,7 +119,8 @@ def acquire_zsweep(
                 warn("the stage was not referenced; it was homed before the sweep")
                 stage.home(timeout_s=config.stage.home_timeout_s)
             settings = camera.configure(exposure_us=spec.exposure_us, gain_db=spec.gain_db)
-            light = spec.light if spec.light is not None else {head.light.channels()[0]: DEFAULT_LIGHT_PCT}
+            # A sweep in the dark measures nothing: without a `light` in the spec, the configured default.
+            light = spec.light if spec.light is not None else head.config.light.default_intensity_pct
             head.light.apply(light)
             frame_timeout_s = config.camera.timeout_s + settings.exposure_us * 1e-6
 

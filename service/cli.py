@@ -11,13 +11,16 @@ import json
 import math
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Callable
 
-from drivers.config import ConfigError, load_config
+from pydantic import ValidationError
+
+from drivers.config import ConfigError, load_config, validation_summary
 from drivers.errors import DeviceError
 from drivers.instrument import Instrument
+from service.client import ApiError
+from service.files import atomic_path, write_bytes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,7 +31,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return args.run(args) or 0
-    except (ConfigError, DeviceError, ValueError) as exc:
+    except ValidationError as exc:
+        print(f"omm3d: {validation_summary(exc)}", file=sys.stderr)
+        return 1
+    except (ConfigError, DeviceError, ValueError, ApiError) as exc:
         print(f"omm3d: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
@@ -45,7 +51,33 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=int(os.environ.get("OMM3D_PORT", "8000")))
     serve.add_argument("--data-dir", default=os.environ.get("OMM3D_DATA_DIR", "data"),
                        help="where job records and raw data are kept (default: ./data)")
+    serve.add_argument("--no-startup-key", action="store_true",
+                       help="do not print a fresh admin key (for a PC whose log is kept; use `omm3d keys`)")
     serve.set_defaults(run=_serve)
+
+    keys = commands.add_parser("keys", help="API keys of a data directory (run on the instrument PC)")
+    keys.add_argument("--data-dir", default=os.environ.get("OMM3D_DATA_DIR", "data"))
+    key_commands = keys.add_subparsers(title="key commands")
+    create = key_commands.add_parser("create", help="print a new key (shown once)")
+    create.add_argument("role", choices=["viewer", "operator", "admin"])
+    create.add_argument("--label", default="", help="who or what the key is for")
+    create.set_defaults(run=_keys_create)
+    key_commands.add_parser("list", help="every key's id, role and label").set_defaults(run=_keys_list)
+    revoke = key_commands.add_parser("revoke", help="revoke a key by id")
+    revoke.add_argument("key_id")
+    revoke.set_defaults(run=_keys_revoke)
+
+    measure = commands.add_parser("measure", help="submit a job spec to a running service, follow it, download")
+    _service_options(measure)
+    measure.add_argument("spec", help='job spec as JSON text or @FILE, e.g. \'{"kind": "zsweep", "z_um": [0, 5, 10]}\'')
+    measure.add_argument("--out", type=Path, help="download every result into this folder")
+    measure.set_defaults(run=_measure)
+
+    jobs = commands.add_parser("jobs", help="list the jobs of a running service")
+    _service_options(jobs)
+    jobs.add_argument("--state", action="append", help="only jobs in this state (repeatable)")
+    jobs.add_argument("--limit", type=int, default=20)
+    jobs.set_defaults(run=_jobs)
 
     devices = commands.add_parser("devices", help="commission the camera, stage and light one command at a time")
     _config_option(devices)
@@ -80,6 +112,19 @@ def _config_option(parser: argparse.ArgumentParser) -> None:
                         help="instrument TOML file (default: the built-in simulated instrument)")
 
 
+def _service_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--url", default=os.environ.get("OMM3D_URL", "http://127.0.0.1:8000"))
+    parser.add_argument("--key", default=os.environ.get("OMM3D_API_KEY"), help="API key (or $OMM3D_API_KEY)")
+
+
+def _client(args: argparse.Namespace):
+    from service.client import Client
+
+    if not args.key:
+        raise ValueError("--key: an API key is needed (or set OMM3D_API_KEY)")
+    return Client(args.url, args.key)
+
+
 def _instrument(args: argparse.Namespace) -> Instrument:
     return Instrument.from_config(load_config(args.config))
 
@@ -106,7 +151,57 @@ def _with_device(args: argparse.Namespace, name: str, action: Callable[[Instrume
 def _serve(args: argparse.Namespace) -> int:
     from service.server import serve
 
-    serve(args.config, host=args.host, port=args.port, data_dir=args.data_dir)
+    serve(args.config, host=args.host, port=args.port, data_dir=args.data_dir,
+          startup_key=not args.no_startup_key)
+    return 0
+
+
+def _keys_create(args: argparse.Namespace) -> int:
+    from service.auth import create_key
+
+    secret, record = create_key(args.data_dir, args.role, args.label)
+    print(f"{secret}  (id {record.id}, role {record.role}; shown once)")
+    return 0
+
+
+def _keys_list(args: argparse.Namespace) -> int:
+    from service.auth import list_keys
+
+    for record in list_keys(args.data_dir):
+        state = "revoked" if record.revoked_at is not None else "active"
+        print(f"{record.id}  {record.role:<8}  {state:<7}  {record.label}")
+    return 0
+
+
+def _keys_revoke(args: argparse.Namespace) -> int:
+    from service.auth import revoke_key
+
+    revoke_key(args.data_dir, args.key_id)
+    print(f"revoked {args.key_id}")
+    return 0
+
+
+def _measure(args: argparse.Namespace) -> int:
+    text = Path(args.spec[1:]).read_text(encoding="utf-8") if args.spec.startswith("@") else args.spec
+    try:
+        spec = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"spec: not valid JSON: {exc}") from None
+
+    def show(event) -> None:
+        print(f"\r{event.state.value:<11} {100 * event.progress.fraction:5.1f} %", end="", file=sys.stderr,
+              flush=True)
+
+    job = _client(args).run(spec, args.out, on_event=show)
+    print(file=sys.stderr)
+    print(f"job {job.id} {job.state.value}" + (f"; results in {args.out}" if args.out else ""))
+    return 0
+
+
+def _jobs(args: argparse.Namespace) -> int:
+    page = _client(args).jobs(state=args.state, limit=args.limit)
+    for job in page.items:
+        print(f"{job.id}  {job.kind:<9}  {job.state.value:<11}  {job.error or ''}")
     return 0
 
 
@@ -195,10 +290,11 @@ def _grab(args: argparse.Namespace) -> int:
         records = []
         for index, frame in enumerate(frames):
             name = f"frame_{index:04d}.tiff"
-            _write_atomically(args.out / name, lambda path, image=frame.image: tifffile.imwrite(path, image))
+            with atomic_path(args.out / name) as tmp:
+                tifffile.imwrite(tmp, frame.image)
             records.append({"file": name, **frame.metadata()})
         text = _dumps({"camera": _camera_identity(camera), "frames": records}, indent=2, default=str)
-        _write_atomically(args.out / "frames.json", lambda path: Path(path).write_text(text, encoding="utf-8"))
+        write_bytes(args.out / "frames.json", text.encode("utf-8"))
         print(f"{len(frames)} frame(s) written to {args.out}")
 
     return _with_device(args, "camera", grab)
@@ -221,17 +317,6 @@ def _dumps(value: object, **options: object) -> str:
 def _camera_identity(camera) -> dict:
     info = camera.info()
     return {"vendor": info.vendor, "model": info.model, "serial": info.serial, "device_id": info.device_id}
-
-
-def _write_atomically(path: Path, write: Callable[[str], None]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _emulate(args: argparse.Namespace) -> int:

@@ -134,3 +134,42 @@ def test_grab_through_a_real_gentl_producer(tmp_path):
     assert meta["camera"]["device_id"] == "VikyTL_DEV_green"
     assert meta["frames"][0]["exposure_us"] is None
     assert tifffile.imread(out / "frame_0001.tiff").dtype.name == "uint8"
+
+
+def test_keys_measure_and_jobs_against_a_running_service(tmp_path):
+    from test_api_support import ServerProcess, write_config
+
+    data_dir = tmp_path / "data"
+    server = ServerProcess(data_dir, write_config(tmp_path / "head.toml")).start()
+    try:
+        created = omm3d("keys", "--data-dir", str(data_dir), "create", "operator", "--label", "cell 4 MES")
+        assert created.returncode == 0, created.stderr
+        secret = created.stdout.split()[0]
+        key_id = created.stdout.split("(id ")[1].split(",")[0]
+        listed = omm3d("keys", "--data-dir", str(data_dir), "list").stdout
+        assert any(line.startswith(key_id) and "operator" in line and "cell 4 MES" in line
+                   for line in listed.splitlines())
+
+        spec = json.dumps({"kind": "zsweep", "z_um": {"start": -10, "stop": 44, "step": 2}, "outputs": ["sff"]})
+        out = tmp_path / "results"
+        measured = omm3d("measure", "--url", server.url, "--key", secret, spec, "--out", str(out), timeout=180)
+        assert measured.returncode == 0, measured.stderr
+        job_id = measured.stdout.split()[1]
+        assert measured.stdout.startswith(f"job {job_id} succeeded")
+        depth = tifffile.imread(out / "depth.tiff")
+        assert depth.shape == (120, 160)
+        report = json.loads((out / "report.json").read_text())
+        assert report["job"] == job_id
+
+        jobs = omm3d("jobs", "--url", server.url, "--key", secret)
+        assert jobs.stdout.startswith(job_id) and "succeeded" in jobs.stdout
+
+        bad = omm3d("measure", "--url", server.url, "--key", secret, '{"kind": "zsweep", "z_um": [0, 5]}')
+        assert bad.returncode == 1 and "z_um" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+        revoked = omm3d("keys", "--data-dir", str(data_dir), "revoke", key_id)
+        assert revoked.returncode == 0
+        refused = omm3d("jobs", "--url", server.url, "--key", secret)
+        assert refused.returncode == 1 and f"API key {key_id} was revoked" in refused.stderr
+    finally:
+        server.stop()
