@@ -24,6 +24,13 @@ from processing.lightfield.refocus import extract_elemental_images, refocus
 from processing.sff import FocusResult, shape_from_focus
 
 
+# Shape-from-focus settings for refocused stacks. A point is seen by ~10 EIs, so out of focus it is ghosted rather
+# than blurred: the focus curves are broad with a high floor (low "confidence" everywhere, hence no cut on it), the
+# estimates scatter over several planes (hence a wide box and outlier tests in units of many planes, and no
+# discontinuity test, which would take the scatter for jumps).
+SFF_DEFAULTS: dict[str, Any] = dict(window=15, min_confidence=0.0, outlier_steps=8.0, discontinuity_steps=None)
+
+
 @dataclass(frozen=True)
 class MlaGeometry:
     """Optics that turn disparity into height.
@@ -129,8 +136,7 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
         Optics for disparity -> height.
     range_um : (float, float), optional
         Heights (relative to the focal plane) to search; the planes are spaced evenly in disparity between the
-        two ends. Default: +-1/4 of the image distance over ``M^2``... i.e. disparities within 20 % of the
-        focal plane's.
+        two ends. Default: disparities within +-20 % of the focal plane's.
     n_planes : int
         Number of planes K (seed 000/001 use tens; 32-128).
     disparities_px : array_like, optional
@@ -146,8 +152,8 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     device : {'auto', 'cpu', 'numpy', 'cuda'}
         Where the refocusing runs.
     **sff_options
-        Passed to :func:`processing.sff.shape_from_focus` (``measure``, ``window``, ``refine``, ...). The
-        stack's "heights" there are the planes' disparities.
+        Passed to :func:`processing.sff.shape_from_focus` (``measure``, ``window``, ``refine``, ...), over
+        :data:`SFF_DEFAULTS`. The stack's "heights" there are the planes' disparities.
 
     Returns
     -------
@@ -179,7 +185,7 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
         planes = np.asarray(disparities_px, np.float64)
     eis = extract_elemental_images(frame, grid, radius_px=radius_px)
     stack = refocus(eis, planes, step_px=step_px, device=device)
-    result = shape_from_focus(stack.stack, stack.disparity_px, **sff_options)
+    result = shape_from_focus(stack.stack, stack.disparity_px, **{**SFF_DEFAULTS, **sff_options})
     disparity = result.depth_um.copy()
     disparity[stack.views < float(min_views)] = np.nan
     height = geometry.height_um(disparity, z_um).astype(np.float32)

@@ -1,0 +1,194 @@
+"""Light-field refocusing and depth against the simulator's MLA optics and ground truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.sim import SensorModel, surfaces
+from drivers.sim.mla import MlaOptics
+from processing.focus import focus_measure
+from processing.lightfield import (
+    MlaGeometry,
+    calibrate_grid,
+    correct_frame,
+    depth_from_light_field,
+    extract_elemental_images,
+    fit_height_scale,
+    refocus,
+)
+
+SHAPE = (700, 900)
+# The simulator's default puts the lenslets' sharp plane at a = 3 f: a point is then seen by about 2 x 2 EIs, too
+# few for refocusing to tell planes apart (docs/lightfield.md). At a = 5 f it is seen by ~10 (disparity ~11 px of
+# a 43.5 px EI), the configuration these tests measure.
+OPTICS = MlaOptics(image_distance_um=5 * 5600.0)
+
+
+def geometry_of(optics: MlaOptics) -> MlaGeometry:
+    return MlaGeometry(pitch_um=optics.pitch_um, focal_length_um=optics.focal_length_um, gap_um=optics.gap_um,
+                       pixel_um=optics.sensor_pixel_um, magnification=optics.magnification)
+
+
+@pytest.fixture(scope="module")
+def white_and_grid():
+    renderer = OPTICS.renderer(surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, texture="none"))
+    white = SensorModel(bit_depth=12).expose(renderer.white(), np.random.default_rng(0))
+    return white, calibrate_grid(white)
+
+
+def frame_of(surface, seed=1):
+    raw = SensorModel(bit_depth=12).expose(OPTICS.renderer(surface).render(0.0), np.random.default_rng(seed))
+    return raw
+
+
+def truth_on_grid(depth, surface):
+    """Ground-truth heights at the depth map's lateral positions, and the mask of positions on the surface."""
+    px = depth.x_um / surface.px_um
+    py = depth.y_um / surface.px_um
+    h, w = surface.shape
+    ix = np.clip(np.rint(px).astype(int), 0, w - 1)
+    iy = np.clip(np.rint(py).astype(int), 0, h - 1)
+    inside = ((px >= 0) & (px <= w - 1))[None, :] & ((py >= 0) & (py <= h - 1))[:, None]
+    return surface.height_um[iy[:, None], ix[None, :]], inside
+
+
+def test_correct_frame_divides_out_dark_and_white():
+    rng = np.random.default_rng(0)
+    white = rng.uniform(1000, 3000, (40, 50)).astype(np.uint16)
+    white[:, :5] = 100  # between the EIs: no light
+    dark = np.full((40, 50), 100, np.uint16)
+    raw = ((white.astype(np.float64) - 100) * 0.25 + 100).astype(np.uint16)
+    out = correct_frame(raw, dark=dark, white=white)
+    assert out.dtype == np.float32
+    assert np.allclose(out[:, 5:], 0.25, atol=2e-3)
+    assert (out[:, :5] == 0).all()
+    assert np.allclose(correct_frame(raw, dark=dark), raw.astype(np.float32) - 100)
+    with pytest.raises(ValueError, match=r"white must have shape \(40, 50\)"):
+        correct_frame(raw, white=white[:10])
+    with pytest.raises(ValueError, match="min_white"):
+        correct_frame(raw, white=white, min_white=2.0)
+    with pytest.raises(ValueError, match="white has no lit pixels"):
+        correct_frame(raw, white=np.zeros_like(white))
+
+
+def test_elemental_images_are_centred_on_the_lenses(white_and_grid):
+    white, grid = white_and_grid
+    frame = correct_frame(frame_of(surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, texture_scale_um=10.0)),
+                          white=white)
+    eis = extract_elemental_images(frame, grid)
+    half = eis.images.shape[1] // 2
+    centre = cv2.remap(frame, eis.centers_px[:, 0].astype(np.float32)[None], eis.centers_px[:, 1].astype(
+        np.float32)[None], cv2.INTER_LINEAR)[0]
+    assert np.allclose(eis.images[:, half, half], centre, atol=2e-3)
+    assert eis.radius_px == pytest.approx(0.45 * grid.pitch_px)
+    assert eis.aperture[half, half] == 1.0 and eis.aperture[0, 0] == 0.0
+    assert np.allclose(eis.q @ np.eye(2) * grid.pitch_px + eis.reference_px, eis.centers_px)
+    with pytest.raises(ValueError, match="radius_px"):
+        extract_elemental_images(frame, grid, radius_px=grid.pitch_px)
+    with pytest.raises(ValueError, match="aperture"):
+        extract_elemental_images(frame, grid, aperture="hex")
+    with pytest.raises(ValueError, match="frame must have shape"):
+        extract_elemental_images(frame[:100], grid)
+
+
+@pytest.mark.parametrize("height_um", [-100.0, 0.0, 100.0])
+def test_refocused_plane_is_sharpest_at_the_optics_disparity(white_and_grid, height_um):
+    white, grid = white_and_grid
+    plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=height_um, texture_scale_um=10.0,
+                                  texture_seed=4)
+    eis = extract_elemental_images(correct_frame(frame_of(plane), white=white), grid)
+    d0 = float(OPTICS.disparity_px(0.0))
+    planes = np.linspace(0.8 * d0, 1.2 * d0, 33)
+    stack = refocus(eis, planes, device="numpy")
+    h, w = stack.stack.shape[1:]
+    centre = (slice(h // 2 - 40, h // 2 + 40), slice(w // 2 - 40, w // 2 + 40))
+    sharpness = [focus_measure(img[centre], "tenengrad", 1).mean() for img in stack.stack]
+    step = planes[1] - planes[0]
+    assert planes[int(np.argmax(sharpness))] == pytest.approx(float(OPTICS.disparity_px(height_um)), abs=1.01 * step)
+    if height_um == 0.0:  # the torch implementation computes the same sums
+        again = refocus(eis, planes[::4], device="cpu")
+        assert np.abs(again.stack - stack.stack[::4]).max() < 1e-4
+        assert np.allclose(again.views, refocus(eis, planes[::4], device="numpy").views, atol=1e-4)
+
+
+def test_step_height_after_scale_calibration_on_another_step(white_and_grid):
+    white, grid = white_and_grid
+    geometry = geometry_of(OPTICS)
+
+    def measure(height_um, seed, geo):
+        # Range: half a step below the base to half a step above the top (the low level's estimate drifts up
+        # when the range reaches much further below it; docs/lightfield.md, open problems).
+        s = surfaces.step(SHAPE, OPTICS.px_um, height_um=height_um, texture_scale_um=10.0, texture_seed=seed)
+        frame = correct_frame(frame_of(s, seed), white=white)
+        return s, depth_from_light_field(frame, grid, geo, range_um=(-0.5 * height_um, 1.5 * height_um),
+                                         n_planes=64, device="numpy")
+
+    _, reference = measure(100.0, 3, geometry)
+    calibrated = fit_height_scale(reference, geometry, step_um=100.0)
+    assert 0.9 < calibrated.height_scale < 1.1
+
+    surface, depth = measure(60.0, 5, calibrated)
+    truth, inside = truth_on_grid(depth, surface)
+    valid = depth.valid & inside
+    assert valid.sum() / inside.sum() > 0.6  # coverage
+    top, bottom = valid & (truth > 30.0), valid & (truth < 30.0)
+    step = np.median(depth.height_um[top]) - np.median(depth.height_um[bottom])
+    # The issue's goal is 2 %; this optics reaches 1-8 % depending on texture and range (docs/lightfield.md).
+    assert step == pytest.approx(60.0, rel=0.10)
+    err = depth.height_um[valid] - truth[valid]
+    # Measuring range 120 um: RMSE and median |error| as in docs/lightfield.md.
+    assert np.sqrt(np.mean(err ** 2)) < 25.0
+    assert np.median(np.abs(err)) < 12.0
+
+
+def test_tilted_plane_scale_fit(white_and_grid):
+    white, grid = white_and_grid
+    plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.15, offset_um=-30.0, texture_scale_um=10.0,
+                                  texture_seed=6)
+    frame = correct_frame(frame_of(plane, 6), white=white)
+    geometry = geometry_of(OPTICS)
+    depth = depth_from_light_field(frame, grid, geometry, range_um=(-50.0, 100.0), n_planes=48, device="numpy")
+    calibrated = fit_height_scale(depth, geometry, slope=(0.15, 0.0))
+    # Slopes come out 10-40 % off at this optics (docs/lightfield.md, open problems); the design scale is 1.
+    assert 0.7 < calibrated.height_scale < 1.4
+    # With the fitted scale the same measurement shows the known slope: a second fit changes nothing.
+    rescaled = dataclasses.replace(depth, height_um=calibrated.height_um(depth.disparity_px).astype(np.float32))
+    assert fit_height_scale(rescaled, calibrated, slope=(0.15, 0.0)).height_scale == \
+        pytest.approx(calibrated.height_scale, rel=1e-3)
+    with pytest.raises(ValueError, match="exactly one of step_um or slope"):
+        fit_height_scale(depth, geometry)
+    with pytest.raises(ValueError, match="slope must not be zero"):
+        fit_height_scale(depth, geometry, slope=(0.0, 0.0))
+
+
+def test_geometry_inverts_the_simulator_disparity():
+    geometry = geometry_of(OPTICS)
+    dz = np.array([-80.0, 0.0, 45.0, 120.0])
+    assert np.allclose(geometry.disparity_px(dz), OPTICS.disparity_px(dz))
+    assert np.allclose(geometry.height_um(OPTICS.disparity_px(dz), z_um=10.0), dz + 10.0)
+    assert geometry.image_distance_um == pytest.approx(OPTICS.image_distance_um)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="gap_um"):
+        MlaGeometry(gap_um=1000.0)
+    with pytest.raises(ValueError, match="pixel_um"):
+        MlaGeometry(pixel_um=-1.0)
+    images = np.zeros((4, 9, 9), np.float32)
+    from processing.lightfield import ElementalImages
+
+    eis = ElementalImages(images, np.ones((9, 9), np.float32), np.zeros((4, 2)), np.eye(4, 2), np.zeros(2), 10.0, 4.0)
+    with pytest.raises(ValueError, match="at least 3"):
+        refocus(eis, [1.0, 2.0])
+    with pytest.raises(ValueError, match="strictly monotonic"):
+        refocus(eis, [1.0, 3.0, 2.0])
+    with pytest.raises(ValueError, match="one sign"):
+        refocus(eis, [-1.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="device"):
+        refocus(eis, [1.0, 2.0, 3.0], device="tpu")
+    with pytest.raises(ValueError, match="step_px"):
+        refocus(eis, [1.0, 2.0, 3.0], step_px=0.0)
