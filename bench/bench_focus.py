@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines)
     print(text)
     if args.write:
-        write_section(Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md", text + "\n")
+        write_section(Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md", text + "\n\n")
     return 0
 
 
