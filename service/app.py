@@ -9,7 +9,7 @@ from typing import AsyncIterator
 from fastapi import FastAPI
 
 from drivers.instrument import Instrument
-from service import errors
+from service import dashboard, errors
 from service.deps import Service
 from service.events import EventBus
 from service.files import DataDir
@@ -65,4 +65,5 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(instrument_routes.config_router, prefix=API_PREFIX)
     app.add_middleware(BodyLimit, prefix=f"{API_PREFIX}/uploads", max_bytes=max_upload_bytes)
+    dashboard.mount(app)
     return app

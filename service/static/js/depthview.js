@@ -1,0 +1,326 @@
+// The height map in false colour with its colour bar, the height under the cursor, and the line-profile tool:
+// draw a line on the map, see the heights along it, pick two levels on the plot, read the step between them.
+
+import { INVALID_RGB, finiteSorted, fitCanvas, fmt, median, percentile, ticks, viridis } from "./plot.js";
+
+// Heights along the segment p0-p1 (continuous pixel coordinates, pixel (i, j) covers i..i+1), one sample per
+// pixel of length: each sample is the height of the pixel it falls in (no interpolation across a step edge).
+export function sampleLine(depth, p0, p1, pxUm) {
+  const length = Math.hypot(p1.x - p0.x, p1.y - p0.y);
+  const n = Math.max(2, Math.ceil(length) + 1);
+  const distanceUm = new Float64Array(n);
+  const heightUm = new Float64Array(n);
+  for (let i = 0; i < n; i++) {
+    const t = i / (n - 1);
+    const col = Math.min(depth.width - 1, Math.max(0, Math.floor(p0.x + t * (p1.x - p0.x))));
+    const row = Math.min(depth.height - 1, Math.max(0, Math.floor(p0.y + t * (p1.y - p0.y))));
+    distanceUm[i] = t * length * pxUm;
+    heightUm[i] = depth.data[row * depth.width + col];
+  }
+  return { distanceUm, heightUm };
+}
+
+// Median height of the profile samples between two distances; NaN where no valid sample lies there.
+export function levelOf(profile, fromUm, toUm) {
+  const lo = Math.min(fromUm, toUm);
+  const hi = Math.max(fromUm, toUm);
+  const picked = [];
+  profile.distanceUm.forEach((d, i) => { if (d >= lo && d <= hi) picked.push(profile.heightUm[i]); });
+  const valid = picked.filter(Number.isFinite);
+  return { lo, hi, heightUm: median(valid), count: valid.length };
+}
+
+const PLOT = { left: 52, right: 12, top: 10, bottom: 34 };
+const LEVEL_COLOURS = { A: "#d9480f", B: "#1971c2" };
+
+export class DepthView {
+  constructor(root, depth, pxUm) {
+    this.depth = depth;
+    this.pxUm = pxUm;
+    this.map = root.querySelector("#depth-canvas");
+    this.overlay = root.querySelector("#depth-overlay");
+    this.bar = root.querySelector("#colour-bar");
+    this.readout = root.querySelector("#cursor-readout");
+    this.plot = root.querySelector("#profile-plot");
+    this.profileReadout = root.querySelector("#profile-readout");
+    this.stepReadout = root.querySelector("#step-readout");
+    const sorted = finiteSorted(depth.data);
+    this.lo = percentile(sorted, 1);
+    this.hi = percentile(sorted, 99);
+    if (!(this.hi > this.lo)) { this.lo -= 0.5; this.hi += 0.5; }
+    this.line = null;
+    this.profile = null;
+    this.levels = {};
+    this.nextLevel = "A";
+    this.drawMap();
+    this.bindMap();
+    this.bindPlot();
+    this.resize = () => this.redraw();
+    window.addEventListener("resize", this.resize);
+    this.redraw();
+  }
+
+  destroy() {
+    window.removeEventListener("resize", this.resize);
+  }
+
+  // The largest size with the map's aspect ratio that fits the card's width and most of the screen's height.
+  layout() {
+    const area = this.map.parentElement.parentElement.getBoundingClientRect();
+    const scale = Math.min(area.width / this.depth.width, (0.52 * window.innerHeight) / this.depth.height);
+    this.map.style.width = `${Math.floor(this.depth.width * scale)}px`;
+    this.map.style.height = `${Math.floor(this.depth.height * scale)}px`;
+  }
+
+  redraw() {
+    this.layout();
+    this.drawBar();
+    this.drawOverlay();
+    this.drawProfile();
+  }
+
+  colour(z) {
+    return Number.isFinite(z) ? viridis((z - this.lo) / (this.hi - this.lo)) : INVALID_RGB;
+  }
+
+  drawMap() {
+    const { width, height, data } = this.depth;
+    this.map.width = width;
+    this.map.height = height;
+    const ctx = this.map.getContext("2d");
+    const image = ctx.createImageData(width, height);
+    for (let i = 0; i < data.length; i++) {
+      const [r, g, b] = this.colour(data[i]);
+      image.data.set([r, g, b, 255], 4 * i);
+    }
+    ctx.putImageData(image, 0, 0);
+  }
+
+  drawBar() {
+    const { ctx, width, height } = fitCanvas(this.bar);
+    ctx.clearRect(0, 0, width, height);
+    const top = 8;
+    const bottom = height - 8;
+    const barW = 14;
+    for (let y = top; y < bottom; y++) {
+      const [r, g, b] = viridis(1 - (y - top) / (bottom - top));
+      ctx.fillStyle = `rgb(${r},${g},${b})`;
+      ctx.fillRect(0, y, barW, 1);
+    }
+    ctx.fillStyle = getComputedStyle(this.bar).color;
+    ctx.font = "11px system-ui, sans-serif";
+    ctx.textBaseline = "middle";
+    for (const t of ticks(this.lo, this.hi, 5)) {
+      const y = bottom - ((t - this.lo) / (this.hi - this.lo)) * (bottom - top);
+      ctx.fillRect(barW, y, 4, 1);
+      ctx.fillText(`${+t.toPrecision(6)}`, barW + 6, y);
+    }
+    ctx.save();
+    ctx.translate(width - 4, height / 2);
+    ctx.rotate(-Math.PI / 2);
+    ctx.textAlign = "center";
+    ctx.fillText("height / µm", 0, 0);
+    ctx.restore();
+  }
+
+  pixelAt(event) {
+    const rect = this.map.getBoundingClientRect();
+    return {
+      x: ((event.clientX - rect.left) / rect.width) * this.depth.width,
+      y: ((event.clientY - rect.top) / rect.height) * this.depth.height,
+    };
+  }
+
+  showHeight(p) {
+    const col = Math.floor(p.x);
+    const row = Math.floor(p.y);
+    if (col < 0 || row < 0 || col >= this.depth.width || row >= this.depth.height) return;
+    const z = this.depth.data[row * this.depth.width + col];
+    const where = `x ${col} px, y ${row} px (${fmt(col * this.pxUm, 1)}, ${fmt(row * this.pxUm, 1)} µm)`;
+    this.readout.textContent = `${where}: ${Number.isFinite(z) ? `z ${fmt(z)} µm` : "no valid height"}`;
+  }
+
+  bindMap() {
+    let drawing = false;
+    this.overlay.addEventListener("pointerdown", (e) => {
+      drawing = true;
+      this.overlay.setPointerCapture(e.pointerId);
+      const p = this.pixelAt(e);
+      this.line = { p0: p, p1: p };
+      this.showHeight(p);
+      this.drawOverlay();
+    });
+    this.overlay.addEventListener("pointermove", (e) => {
+      const p = this.pixelAt(e);
+      this.showHeight(p);
+      if (drawing) { this.line.p1 = p; this.drawOverlay(); }
+    });
+    const finish = (e) => {
+      if (!drawing) return;
+      drawing = false;
+      this.line.p1 = this.pixelAt(e);
+      this.setLine(this.line.p0, this.line.p1);
+    };
+    this.overlay.addEventListener("pointerup", finish);
+    this.overlay.addEventListener("pointercancel", finish);
+  }
+
+  setLine(p0, p1) {
+    this.line = { p0, p1 };
+    this.levels = {};
+    this.nextLevel = "A";
+    if (Math.hypot(p1.x - p0.x, p1.y - p0.y) < 2) {
+      this.profile = null;
+      this.profileReadout.textContent = "Drag across the map to draw a profile line.";
+    } else {
+      this.profile = sampleLine(this.depth, p0, p1, this.pxUm);
+      const f = (p) => `(${Math.floor(p.x)}, ${Math.floor(p.y)})`;
+      this.profileReadout.textContent = `Profile ${f(p0)} → ${f(p1)} px, ${fmt(this.profile.distanceUm.at(-1), 1)} µm long. ` +
+        "Drag on the plot to pick level A, then level B.";
+    }
+    this.showStep();
+    this.drawOverlay();
+    this.drawProfile();
+  }
+
+  drawOverlay() {
+    const { ctx, width, height } = fitCanvas(this.overlay);
+    ctx.clearRect(0, 0, width, height);
+    if (!this.line) return;
+    const sx = width / this.depth.width;
+    const sy = height / this.depth.height;
+    ctx.lineWidth = 2;
+    ctx.strokeStyle = "#fff";
+    ctx.shadowColor = "#000";
+    ctx.shadowBlur = 3;
+    ctx.beginPath();
+    ctx.moveTo(this.line.p0.x * sx, this.line.p0.y * sy);
+    ctx.lineTo(this.line.p1.x * sx, this.line.p1.y * sy);
+    ctx.stroke();
+    for (const [name, level] of Object.entries(this.levels)) {
+      // Mark each picked stretch on the map line too, so the operator sees where the levels lie.
+      const total = this.profile.distanceUm.at(-1);
+      const at = (d) => ({ x: this.line.p0.x + (d / total) * (this.line.p1.x - this.line.p0.x),
+        y: this.line.p0.y + (d / total) * (this.line.p1.y - this.line.p0.y) });
+      const a = at(level.lo);
+      const b = at(level.hi);
+      ctx.strokeStyle = LEVEL_COLOURS[name];
+      ctx.lineWidth = 5;
+      ctx.beginPath();
+      ctx.moveTo(a.x * sx, a.y * sy);
+      ctx.lineTo(b.x * sx, b.y * sy);
+      ctx.stroke();
+    }
+  }
+
+  plotFrame() {
+    const { ctx, width, height } = fitCanvas(this.plot);
+    const d = this.profile.distanceUm;
+    const h = finiteSorted(this.profile.heightUm);
+    let zlo = h.length ? h[0] : 0;
+    let zhi = h.length ? h[h.length - 1] : 1;
+    const pad = Math.max(0.05 * (zhi - zlo), 0.5);
+    zlo -= pad;
+    zhi += pad;
+    const x = (v) => PLOT.left + (v / d.at(-1)) * (width - PLOT.left - PLOT.right);
+    const y = (v) => height - PLOT.bottom - ((v - zlo) / (zhi - zlo)) * (height - PLOT.top - PLOT.bottom);
+    const toDistance = (px) => ((px - PLOT.left) / (width - PLOT.left - PLOT.right)) * d.at(-1);
+    return { ctx, width, height, x, y, zlo, zhi, toDistance };
+  }
+
+  drawProfile() {
+    if (!this.profile) {
+      const { ctx, width, height } = fitCanvas(this.plot);
+      ctx.clearRect(0, 0, width, height);
+      return;
+    }
+    const f = this.plotFrame();
+    const { ctx, width, height, x, y } = f;
+    const ink = getComputedStyle(this.plot).color;
+    ctx.clearRect(0, 0, width, height);
+    ctx.font = "11px system-ui, sans-serif";
+    ctx.fillStyle = ink;
+    ctx.strokeStyle = "rgba(128,128,128,0.35)";
+    ctx.lineWidth = 1;
+    ctx.textAlign = "right";
+    ctx.textBaseline = "middle";
+    for (const t of ticks(f.zlo, f.zhi, 5)) {
+      ctx.beginPath(); ctx.moveTo(PLOT.left, y(t)); ctx.lineTo(width - PLOT.right, y(t)); ctx.stroke();
+      ctx.fillText(`${+t.toPrecision(6)}`, PLOT.left - 4, y(t));
+    }
+    ctx.textAlign = "center";
+    ctx.textBaseline = "top";
+    const total = this.profile.distanceUm.at(-1);
+    for (const t of ticks(0, total, 6)) ctx.fillText(`${+t.toPrecision(6)}`, x(t), height - PLOT.bottom + 4);
+    ctx.fillText("distance along the line / µm", (PLOT.left + width) / 2, height - 14);
+    ctx.save();
+    ctx.translate(12, (height - PLOT.bottom) / 2);
+    ctx.rotate(-Math.PI / 2);
+    ctx.fillText("height / µm", 0, -6);
+    ctx.restore();
+    for (const [name, level] of Object.entries(this.levels)) {
+      ctx.fillStyle = LEVEL_COLOURS[name] + "33";
+      ctx.fillRect(x(level.lo), PLOT.top, Math.max(1, x(level.hi) - x(level.lo)), height - PLOT.top - PLOT.bottom);
+      if (Number.isFinite(level.heightUm)) {
+        ctx.strokeStyle = LEVEL_COLOURS[name];
+        ctx.setLineDash([5, 4]);
+        ctx.beginPath(); ctx.moveTo(PLOT.left, y(level.heightUm)); ctx.lineTo(width - PLOT.right, y(level.heightUm)); ctx.stroke();
+        ctx.setLineDash([]);
+        ctx.fillStyle = LEVEL_COLOURS[name];
+        ctx.textAlign = "left";
+        ctx.fillText(name, x(level.lo) + 3, PLOT.top + 2);
+      }
+    }
+    ctx.strokeStyle = ink;
+    ctx.lineWidth = 1.5;
+    ctx.beginPath();
+    let pen = false;
+    this.profile.distanceUm.forEach((dist, i) => {
+      const z = this.profile.heightUm[i];
+      if (!Number.isFinite(z)) { pen = false; return; }
+      if (pen) ctx.lineTo(x(dist), y(z)); else ctx.moveTo(x(dist), y(z));
+      pen = true;
+    });
+    ctx.stroke();
+  }
+
+  bindPlot() {
+    let start = null;
+    const distanceAt = (e) => {
+      const rect = this.plot.getBoundingClientRect();
+      const total = this.profile.distanceUm.at(-1);
+      return Math.min(total, Math.max(0, this.plotFrame().toDistance(e.clientX - rect.left)));
+    };
+    this.plot.addEventListener("pointerdown", (e) => {
+      if (!this.profile) return;
+      this.plot.setPointerCapture(e.pointerId);
+      start = distanceAt(e);
+    });
+    this.plot.addEventListener("pointermove", (e) => {
+      if (start === null) return;
+      this.levels[this.nextLevel] = levelOf(this.profile, start, distanceAt(e));
+      this.drawProfile();
+    });
+    const finish = (e) => {
+      if (start === null) return;
+      this.levels[this.nextLevel] = levelOf(this.profile, start, distanceAt(e));
+      start = null;
+      this.nextLevel = this.nextLevel === "A" ? "B" : "A";
+      this.showStep();
+      this.drawOverlay();
+      this.drawProfile();
+    };
+    this.plot.addEventListener("pointerup", finish);
+    this.plot.addEventListener("pointercancel", finish);
+  }
+
+  showStep() {
+    const parts = ["A", "B"].filter((n) => this.levels[n]).map((n) => {
+      const l = this.levels[n];
+      return `level ${n} ${fmt(l.heightUm)} µm (median of ${l.count} points, ${fmt(l.lo, 1)}–${fmt(l.hi, 1)} µm)`;
+    });
+    const { A, B } = this.levels;
+    const step = A && B ? B.heightUm - A.heightUm : NaN;
+    this.stepReadout.textContent = (A && B ? `Step height B − A: ${fmt(step)} µm. ` : "") + parts.join("; ");
+  }
+}

@@ -1,0 +1,89 @@
+// Readers for the result files the dashboard draws: the float32 depth TIFF and the binary PLY point cloud,
+// exactly as processing/export.py writes them (uncompressed strips; little-endian PLY).
+
+const TIFF_TYPES = { 3: 2, 4: 4 }; // SHORT, LONG: the only types the tags read here may have
+
+// -> {width, height, data: Float32Array (row-major, NaN = invalid)}
+export function readFloatTiff(buffer) {
+  const view = new DataView(buffer);
+  const order = view.getUint16(0, false);
+  if (order !== 0x4949 && order !== 0x4d4d) throw new Error("depth.tiff: not a TIFF file");
+  const le = order === 0x4949;
+  if (view.getUint16(2, le) !== 42) throw new Error("depth.tiff: BigTIFF or not a TIFF file");
+  const ifd = view.getUint32(4, le);
+  const tags = {};
+  const count = view.getUint16(ifd, le);
+  for (let i = 0; i < count; i++) {
+    const at = ifd + 2 + 12 * i;
+    const tag = view.getUint16(at, le);
+    const type = view.getUint16(at + 2, le);
+    const n = view.getUint32(at + 4, le);
+    const size = TIFF_TYPES[type];
+    if (!size) continue;
+    const base = n * size <= 4 ? at + 8 : view.getUint32(at + 8, le);
+    const values = [];
+    for (let k = 0; k < n; k++) {
+      values.push(size === 2 ? view.getUint16(base + 2 * k, le) : view.getUint32(base + 4 * k, le));
+    }
+    tags[tag] = values;
+  }
+  const width = tags[256][0];
+  const height = tags[257][0];
+  const bits = (tags[258] || [1])[0];
+  const compression = (tags[259] || [1])[0];
+  const format = (tags[339] || [1])[0];
+  if (compression !== 1) throw new Error(`depth.tiff: compression ${compression} is not supported (only none)`);
+  if (bits !== 32 || format !== 3) throw new Error(`depth.tiff: expected float32 pixels, got ${bits}-bit format ${format}`);
+  const offsets = tags[273];
+  const counts = tags[279];
+  const data = new Float32Array(width * height);
+  let pos = 0;
+  for (let s = 0; s < offsets.length; s++) {
+    for (let b = 0; b < counts[s]; b += 4) data[pos++] = view.getFloat32(offsets[s] + b, le);
+  }
+  if (pos !== width * height) throw new Error(`depth.tiff: ${pos} pixels in the strips, expected ${width * height}`);
+  return { width, height, data };
+}
+
+const PLY_SIZES = { char: 1, uchar: 1, short: 2, ushort: 2, int: 4, uint: 4, float: 4, double: 8,
+  int8: 1, uint8: 1, int16: 2, uint16: 2, int32: 4, uint32: 4, float32: 4, float64: 8 };
+
+// -> {count, x, y, z: Float32Array (µm)}
+export function readPly(buffer) {
+  const bytes = new Uint8Array(buffer);
+  const marker = new TextEncoder().encode("end_header\n");
+  let end = -1;
+  for (let i = 0; i + marker.length <= Math.min(bytes.length, 4096); i++) {
+    if (marker.every((c, k) => bytes[i + k] === c)) { end = i + marker.length; break; }
+  }
+  if (end < 0) throw new Error("points.ply: no PLY header");
+  const header = new TextDecoder().decode(bytes.subarray(0, end)).split("\n");
+  if (!header.includes("format binary_little_endian 1.0")) throw new Error("points.ply: not binary little-endian");
+  let count = 0;
+  const props = [];
+  let inVertex = false;
+  for (const line of header) {
+    const words = line.trim().split(/\s+/);
+    if (words[0] === "element") { inVertex = words[1] === "vertex"; if (inVertex) count = Number(words[2]); }
+    else if (words[0] === "property" && inVertex) {
+      if (!(words[1] in PLY_SIZES)) throw new Error(`points.ply: property type ${words[1]} not supported`);
+      props.push({ name: words[2], type: words[1] });
+    }
+  }
+  let stride = 0;
+  const offset = {};
+  for (const p of props) { offset[p.name] = { at: stride, type: p.type }; stride += PLY_SIZES[p.type]; }
+  for (const axis of ["x", "y", "z"]) {
+    if (!offset[axis] || !offset[axis].type.startsWith("float")) throw new Error(`points.ply: no float ${axis}`);
+  }
+  if (end + count * stride > bytes.length) throw new Error("points.ply: file shorter than its header says");
+  const view = new DataView(buffer, end);
+  const out = { count, x: new Float32Array(count), y: new Float32Array(count), z: new Float32Array(count) };
+  for (const axis of ["x", "y", "z"]) {
+    const { at, type } = offset[axis];
+    const read = type === "double" || type === "float64" ? (o) => view.getFloat64(o, true) : (o) => view.getFloat32(o, true);
+    const target = out[axis];
+    for (let i = 0; i < count; i++) target[i] = read(i * stride + at);
+  }
+  return out;
+}

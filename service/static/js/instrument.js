@@ -1,0 +1,148 @@
+// The instrument panel: live camera view (snapshots as fast as the camera gives them), exposure, gain and light,
+// stage position with jog, go-to and home, and the devices' health.
+
+import { getBlob, postJson } from "./api.js";
+import { applyRole, clearFieldErrors, refreshStatus, showFieldErrors } from "./app.js";
+import { fmt } from "./plot.js";
+
+const $ = (id) => document.getElementById(id);
+const LIVE_PAUSE_MS = 150;
+let visible = false;
+let status = null;
+let liveUrl = null;
+let liveRunning = false;
+
+export function show() {
+  visible = true;
+  if (!liveRunning) live();
+}
+
+export function hide() {
+  visible = false;
+}
+
+export function onStatus(s) {
+  status = s;
+  if (!visible) return;
+  $("inst-name").textContent = `${s.name}${s.simulated ? " (simulated)" : ""}`;
+  if (s.stage) {
+    $("stage-pos").textContent = fmt(s.stage.position_um, 2);
+    $("stage-flags").textContent = [s.stage.referenced ? "referenced" : "not referenced",
+      s.stage.moving ? "moving" : s.stage.on_target ? "on target" : "", `travel ${s.stage.travel_um.join(" … ")} µm`]
+      .filter(Boolean).join(" · ");
+  }
+  if (s.camera && document.activeElement !== $("cam-exposure") && document.activeElement !== $("cam-gain")) {
+    $("cam-exposure").placeholder = `${s.camera.settings.exposure_us}`;
+    $("cam-gain").placeholder = `${s.camera.settings.gain_db}`;
+  }
+  buildLight(s.light || {});
+  $("device-health").replaceChildren(...Object.entries(s.health).map(([name, h]) => {
+    const li = document.createElement("li");
+    li.className = h.ok ? "ok" : "bad";
+    li.textContent = `${name}: ${h.ok ? "ok" : h.message}`;
+    return li;
+  }));
+}
+
+function buildLight(channels) {
+  const box = $("light-channels");
+  const names = Object.keys(channels);
+  if (box.dataset.channels === names.join(",")) return;
+  box.dataset.channels = names.join(",");
+  box.replaceChildren(...names.map((name) => {
+    const label = document.createElement("label");
+    label.textContent = `Channel ${name} / %`;
+    const input = document.createElement("input");
+    input.type = "number";
+    input.step = "any";
+    input.name = `light.${name}`;
+    input.dataset.needs = "operator";
+    input.value = channels[name].on ? channels[name].intensity_pct : 0;
+    label.append(input);
+    return label;
+  }));
+  applyRole(box);
+}
+
+// One snapshot after the other while the panel is shown; paused while a job owns the hardware (the service
+// answers 409 then) or the emergency stop is latched.
+async function live() {
+  liveRunning = true;
+  while (visible) {
+    const busy = status && (status.owner && status.owner !== "api" || status.emergency_stopped);
+    if ($("live-on").checked && !busy) {
+      try {
+        await snapshot();
+      } catch (err) {
+        $("live-status").textContent = `Live view: ${err.detail || err}`;
+        await new Promise((r) => setTimeout(r, 1000));
+      }
+    } else {
+      $("live-status").textContent = !$("live-on").checked ? "Live view paused."
+        : status.emergency_stopped ? "Live view paused: emergency stop latched."
+          : `Live view paused: job ${status.owner} owns the hardware.`;
+    }
+    await new Promise((r) => setTimeout(r, LIVE_PAUSE_MS));
+  }
+  liveRunning = false;
+}
+
+async function snapshot(query = "") {
+  const blob = await getBlob(`instrument/camera/snapshot${query}`, { timeoutMs: 10000 });
+  if (liveUrl) URL.revokeObjectURL(liveUrl);
+  liveUrl = URL.createObjectURL(blob);
+  $("live-image").src = liveUrl;
+  $("live-status").textContent = `Live · ${new Date().toLocaleTimeString()}`;
+}
+
+async function act(card, errorSlot, call) {
+  clearFieldErrors(card);
+  try {
+    onStatus(await call());
+  } catch (err) {
+    showFieldErrors(card, err, errorSlot);
+  }
+  refreshStatus();
+}
+
+function numberOrNull(input) {
+  return input.value.trim() === "" ? null : Number(input.value);
+}
+
+$("camera-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  const card = event.target.closest(".card");
+  const params = new URLSearchParams();
+  for (const [name, input] of [["exposure_us", $("cam-exposure")], ["gain_db", $("cam-gain")]]) {
+    if (input.value.trim() !== "") params.set(name, input.value.trim());
+  }
+  clearFieldErrors(card);
+  snapshot(params.size ? `?${params}` : "").then(refreshStatus, (err) => showFieldErrors(card, err, $("camera-error")));
+});
+
+function move(z) {
+  const card = $("move-form").closest(".card");
+  act(card, $("stage-error"), () => postJson("instrument/stage/move", { z_um: z }, { timeoutMs: 120000 }));
+}
+
+$("move-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  move(numberOrNull($("move-z")));
+});
+for (const [id, sign] of [["jog-up", 1], ["jog-down", -1]]) {
+  $(id).addEventListener("click", () => {
+    if (!status || !status.stage) return;
+    move(status.stage.position_um + sign * Number($("jog-step").value));
+  });
+}
+$("home").addEventListener("click", () => {
+  act($("home").closest(".card"), $("stage-error"), () => postJson("instrument/stage/home", null, { timeoutMs: 120000 }));
+});
+$("light-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  const channels = {};
+  for (const input of $("light-channels").querySelectorAll("input")) {
+    channels[input.name.slice("light.".length)] = Number(input.value || 0);
+  }
+  act(event.target.closest(".card"), $("light-error"), () => postJson("instrument/light", { channels }));
+});
