@@ -251,12 +251,24 @@ def _plane_layout(eis: ElementalImages, d: float, origin: np.ndarray):
     return (-fl - half - origin + 1).astype(np.int64), _keys_weights(s - fl)
 
 
+def _banded(w: np.ndarray, size: int) -> np.ndarray:
+    """(N, 4) tap weights -> (N, S, S-3) matrices B with ``(E @ B)[:, k] = sum_t w[t] E[:, k + t]``."""
+    m = size - 3
+    band = np.zeros((len(w), size, m), np.float32)
+    k = np.arange(m)
+    for t in range(4):
+        band[:, k + t, k] = w[:, t, None]
+    return band
+
+
 def _shift_numpy(values: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(N, C, S, S) -> (N, C, S-3, S-3): each EI resampled with its own 4-tap weights along x, then y."""
-    m = values.shape[-1] - 3
-    wx, wy = w[:, 0], w[:, 1]
-    along_x = sum(wx[:, t, None, None, None] * values[:, :, :, t:t + m] for t in range(4))
-    return sum(wy[:, t, None, None, None] * along_x[:, :, t:t + m, :] for t in range(4))
+    """(N, C, S, S) -> (N, C, S-3, S-3): each EI resampled with its own 4-tap weights along x, then y.
+
+    As two batched matrix products (``Wy^T E Wx``), which stream the data twice instead of eight times.
+    """
+    n, c, size, _ = values.shape
+    along_x = np.matmul(values.reshape(n, c * size, size), _banded(w[:, 0], size)).reshape(n, c, size, size - 3)
+    return np.matmul(_banded(w[:, 1], size).transpose(0, 2, 1)[:, None], along_x)
 
 
 def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None = None,
@@ -371,7 +383,8 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, orig
     dev = torch.device(device)
     hc, wc = shape
     ho, wo = out_shape
-    m = values.shape[2] - 3
+    n, _, size, _ = values.shape
+    m = size - 3
     v = torch.from_numpy(np.ascontiguousarray(values)).to(dev)
     local = torch.arange(m, device=dev)
     jj = torch.arange(wo, device=dev, dtype=torch.float64)
@@ -380,9 +393,10 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, orig
     views = torch.full((ho, wo), float("inf"), dtype=torch.float32, device=dev)
     for k, dk in enumerate(d):
         offs, taps = _plane_layout(eis, dk, origin)
-        w = torch.from_numpy(taps).to(dev)
-        along_x = sum(w[:, 0, t, None, None, None] * v[:, :, :, t:t + m] for t in range(4))
-        shifted = sum(w[:, 1, t, None, None, None] * along_x[:, :, t:t + m, :] for t in range(4))
+        wx = torch.from_numpy(_banded(taps[:, 0], size)).to(dev)
+        wy = torch.from_numpy(_banded(taps[:, 1], size)).to(dev).transpose(1, 2)
+        along_x = torch.bmm(v.reshape(n, 2 * size, size), wx).reshape(n, 2, size, m)
+        shifted = torch.matmul(wy[:, None], along_x)
         o = torch.from_numpy(offs).to(dev)
         flat = ((o[:, 1, None, None] + local[None, :, None]) * wc + o[:, 0, None, None] + local[None, None, :])
         acc = torch.zeros((2, hc * wc), dtype=torch.float32, device=dev)
