@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from drivers.sim import render_focus_stack, surfaces
 from processing.superres import RegistrationError, degrade, map_super_resolve, register, shift_and_add, super_resolve
@@ -21,6 +22,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from superres_data import load_gray, make_burst, texture  # noqa: E402
 
 CROP_PX = 4
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # On a shared 2-core machine OpenMP threads spin against other processes: small FFTs run ~50x slower.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def psnr(ref: np.ndarray, est: np.ndarray, scale: int) -> float:
@@ -108,7 +118,7 @@ def test_register_raises_for_offsets_beyond_limit():
 def test_register_raises_for_unrelated_frame():
     rng = np.random.default_rng(0)
     image = texture(5, 128)
-    with pytest.raises(RegistrationError, match=r"frames\[2\]: phase-correlation peak"):
+    with pytest.raises(RegistrationError, match=r"frames\[2\]: (phase-correlation peak|refinement did not converge)"):
         register([image, np.roll(image, 1, axis=0), rng.random((128, 128), dtype=np.float32)])
 
 

@@ -69,7 +69,7 @@ def _shift_and_add(stack: np.ndarray, shifts: np.ndarray, scale: int) -> np.ndar
 
 
 def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.3, data_norm: str = "l1",
-                      lambda_btv: float = 0.05, alpha: float = 0.7, btv_radius: int = 2, n_iter: int = 30,
+                      lambda_btv: float = 0.05, alpha: float = 0.7, btv_radius: int = 2, n_iter: int = 20,
                       device: str | torch.device | None = None) -> np.ndarray:
     """Robust maximum-a-posteriori super-resolution with an explicit forward model and bilateral TV prior.
 
@@ -149,30 +149,50 @@ def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.
     y_t = torch.from_numpy(y_pad).to(dev)
     mask_t = torch.from_numpy(mask).to(dev)
     h_t = transfer_function((prow * scale, pcol * scale), scale, torch.from_numpy(shifts).to(dev), psf_sigma_px)
-    x = torch.from_numpy(x0).to(dev).requires_grad_(True)
+    x = torch.from_numpy(x0).to(dev)
     offsets = [(dr, dc) for dr in range(0, btv_radius + 1) for dc in range(-btv_radius, btv_radius + 1)
                if dr > 0 or dc > 0]
     n_obs = float(k * rows * cols)
+    n_out = float(x.numel())
 
-    def robust(r: torch.Tensor) -> torch.Tensor:
-        return torch.sqrt(r * r + _EPS**2) - _EPS
+    def robust_and_slope(r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Charbonnier value summed, and its derivative (written over ``r``)."""
+        root = torch.sqrt(r * r + _EPS**2)
+        value = (root - _EPS).sum()
+        return value, r.div_(root)
 
-    def objective() -> torch.Tensor:
-        pred = torch.fft.ifft2(fold_decimate(torch.fft.fft2(x)[None] * h_t, scale)).real
-        r = (pred - y_t) * mask_t
-        data = (robust(r) if data_norm == "l1" else 0.5 * r * r / _EPS).sum() / n_obs
-        prior = sum(alpha ** (abs(dr) + abs(dc)) * robust(x - torch.roll(x, (dr, dc), (0, 1))).mean()
-                    for dr, dc in offsets)
-        return data + lambda_btv * prior
+    # Value and gradient by hand, frame by frame: autograd would keep (K, rows, cols) complex temporaries of the
+    # output grid alive, several times the memory and twice the time at x4.
+    def objective(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        spectrum = torch.fft.fft2(x)
+        back = torch.zeros_like(spectrum)
+        data = x.new_zeros(())
+        for j in range(k):
+            r = (torch.fft.ifft2(fold_decimate(spectrum * h_t[j], scale)).real - y_t[j]) * mask_t
+            if data_norm == "l1":
+                value, slope = robust_and_slope(r)
+            else:
+                value, slope = 0.5 * (r * r).sum() / _EPS, r / _EPS
+            data = data + value
+            # Adjoint: LR spectrum tiled over the folded bands, times the conjugate transfer (norms cancel).
+            back += torch.fft.fft2(slope * mask_t).repeat(scale, scale) * h_t[j].conj()
+        grad = torch.fft.ifft2(back).real / n_obs
+        prior = x.new_zeros(())
+        for dr, dc in offsets:
+            w = lambda_btv * alpha ** (abs(dr) + abs(dc)) / n_out
+            value, slope = robust_and_slope(x - torch.roll(x, (dr, dc), (0, 1)))
+            prior = prior + w * value
+            grad += w * (slope - torch.roll(slope, (-dr, -dc), (0, 1)))
+        return data / n_obs + prior, grad
 
     if n_iter:
+        x.requires_grad_(True)
         opt = torch.optim.LBFGS([x], lr=1.0, max_iter=n_iter, history_size=10, line_search_fn="strong_wolfe",
                                 tolerance_grad=1e-9, tolerance_change=1e-12)
 
         def closure() -> torch.Tensor:
-            opt.zero_grad()
-            loss = objective()
-            loss.backward()
+            with torch.no_grad():
+                loss, x.grad = objective(x)
             return loss
 
         opt.step(closure)

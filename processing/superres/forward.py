@@ -46,21 +46,22 @@ def transfer_function(shape_hr: tuple[int, int], scale: int, shifts_px: torch.Te
     """
     rows, cols = shape_hr
     dev = shifts_px.device
-    fy = torch.fft.fftfreq(rows, dtype=torch.float64, device=dev)[:, None]  # cycles per output pixel
-    fx = torch.fft.fftfreq(cols, dtype=torch.float64, device=dev)[None, :]
     sigma = psf_sigma_px * scale
-    otf = torch.exp(-2.0 * math.pi**2 * sigma**2 * (fx**2 + fy**2))
 
-    def box(f: torch.Tensor) -> torch.Tensor:
+    def axis(n: int, shift: torch.Tensor) -> torch.Tensor:
+        # Everything is separable: Gaussian, box and phase ramp factor per axis, so the 2-D transfer is an outer
+        # product (building it directly in 2-D costs more than the solver's iterations at x4).
+        f = torch.fft.fftfreq(n, dtype=torch.float64, device=dev)  # cycles per output pixel
+        otf = torch.exp(-2.0 * math.pi**2 * sigma**2 * f**2)
         # mean of x[n .. n+scale-1]: the pixel integrates the output pixels it covers, anchored at its corner.
-        m = torch.arange(scale, dtype=torch.float64, device=dev).reshape((-1,) + (1,) * f.ndim)
-        return torch.exp(2j * math.pi * f[None] * m).mean(0)
+        m = torch.arange(scale, dtype=torch.float64, device=dev)[:, None]
+        box = torch.exp(2j * math.pi * f[None] * m).mean(0)
+        phase = torch.exp(-2j * math.pi * f[None] * shift.to(torch.float64)[:, None] * scale)
+        return (otf * box)[None] * phase
 
-    base = otf * box(fy) * box(fx)
-    dx = shifts_px[:, 0, None, None].to(torch.float64) * scale
-    dy = shifts_px[:, 1, None, None].to(torch.float64) * scale
-    phase = torch.exp(-2j * math.pi * (fx[None] * dx + fy[None] * dy))
-    return (base[None] * phase).to(torch.complex64)
+    ty = axis(rows, shifts_px[:, 1]).to(torch.complex64)
+    tx = axis(cols, shifts_px[:, 0]).to(torch.complex64)
+    return ty[:, :, None] * tx[:, None, :]
 
 
 def fold_decimate(spectrum_hr: torch.Tensor, scale: int) -> torch.Tensor:
