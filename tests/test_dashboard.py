@@ -352,6 +352,12 @@ def test_emergency_stop_during_a_job_fails_it_with_the_reason(browser, server, k
                                      for r in els(d, "#history-jobs tr")), 10, "the failed job in the history")
         el(browser, "#stop-reset").click()
         until(browser, lambda d: not el(d, "#stop-banner").is_displayed(), 10, "the stop to be released")
+        # Its page says why, and shows no height map (the previous result's must not linger there).
+        go(browser, server, f"#/results/{job_id}", "results")
+        until(browser, lambda d: el(d, "#page-results").get_attribute("data-ready") == "true", 30)
+        status_line = el(browser, "#res-status").text
+        assert status_line.startswith("zsweep · failed: ") and ESTOP_REASON in status_line
+        assert not el(browser, "#depth-canvas").is_displayed() and not el(browser, "#cloud-canvas").is_displayed()
     finally:
         api.post("/api/v1/instrument/reset")
     assert not api.get("/api/v1/instrument").json()["emergency_stopped"]

@@ -31,8 +31,13 @@ export class CloudView {
     this.pitch = 0.9;
     this.zoom = 1;
     this.zScale = 1;
+    this.listeners = new AbortController(); // see DepthView: the next result's view binds the canvas afresh
     this.bind();
     this.draw();
+  }
+
+  destroy() {
+    this.listeners.abort();
   }
 
   setZScale(value) {
@@ -41,12 +46,13 @@ export class CloudView {
   }
 
   bind() {
+    const signal = this.listeners.signal;
     const pointers = new Map();
     let pinch = 0;
     this.canvas.addEventListener("pointerdown", (e) => {
       this.canvas.setPointerCapture(e.pointerId);
       pointers.set(e.pointerId, { x: e.clientX, y: e.clientY });
-    });
+    }, { signal });
     this.canvas.addEventListener("pointermove", (e) => {
       const last = pointers.get(e.pointerId);
       if (!last) return;
@@ -61,16 +67,16 @@ export class CloudView {
         pinch = distance;
       }
       this.draw();
-    });
+    }, { signal });
     const end = (e) => { pointers.delete(e.pointerId); pinch = 0; };
-    this.canvas.addEventListener("pointerup", end);
-    this.canvas.addEventListener("pointercancel", end);
+    this.canvas.addEventListener("pointerup", end, { signal });
+    this.canvas.addEventListener("pointercancel", end, { signal });
     this.canvas.addEventListener("wheel", (e) => {
       e.preventDefault();
       this.zoom = Math.min(20, Math.max(0.2, this.zoom * Math.exp(-e.deltaY * 0.001)));
       this.draw();
-    }, { passive: false });
-    window.addEventListener("resize", () => this.draw());
+    }, { passive: false, signal });
+    window.addEventListener("resize", () => this.draw(), { signal });
   }
 
   draw() {

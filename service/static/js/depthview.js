@@ -52,16 +52,21 @@ export class DepthView {
     this.profile = null;
     this.levels = {};
     this.nextLevel = "A";
+    // Every listener goes with this view: the next result's view binds the same canvases afresh.
+    this.listeners = new AbortController();
     this.drawMap();
     this.bindMap();
     this.bindPlot();
-    this.resize = () => this.redraw();
-    window.addEventListener("resize", this.resize);
+    this.on(window, "resize", () => this.redraw());
     this.redraw();
   }
 
+  on(target, type, handler) {
+    target.addEventListener(type, handler, { signal: this.listeners.signal });
+  }
+
   destroy() {
-    window.removeEventListener("resize", this.resize);
+    this.listeners.abort();
   }
 
   // The largest size with the map's aspect ratio that fits the card's width and most of the screen's height.
@@ -142,7 +147,7 @@ export class DepthView {
 
   bindMap() {
     let drawing = false;
-    this.overlay.addEventListener("pointerdown", (e) => {
+    this.on(this.overlay, "pointerdown", (e) => {
       drawing = true;
       this.overlay.setPointerCapture(e.pointerId);
       const p = this.pixelAt(e);
@@ -150,7 +155,7 @@ export class DepthView {
       this.showHeight(p);
       this.drawOverlay();
     });
-    this.overlay.addEventListener("pointermove", (e) => {
+    this.on(this.overlay, "pointermove", (e) => {
       const p = this.pixelAt(e);
       this.showHeight(p);
       if (drawing) { this.line.p1 = p; this.drawOverlay(); }
@@ -161,8 +166,8 @@ export class DepthView {
       this.line.p1 = this.pixelAt(e);
       this.setLine(this.line.p0, this.line.p1);
     };
-    this.overlay.addEventListener("pointerup", finish);
-    this.overlay.addEventListener("pointercancel", finish);
+    this.on(this.overlay, "pointerup", finish);
+    this.on(this.overlay, "pointercancel", finish);
   }
 
   setLine(p0, p1) {
@@ -291,12 +296,12 @@ export class DepthView {
       const total = this.profile.distanceUm.at(-1);
       return Math.min(total, Math.max(0, this.plotFrame().toDistance(e.clientX - rect.left)));
     };
-    this.plot.addEventListener("pointerdown", (e) => {
+    this.on(this.plot, "pointerdown", (e) => {
       if (!this.profile) return;
       this.plot.setPointerCapture(e.pointerId);
       start = distanceAt(e);
     });
-    this.plot.addEventListener("pointermove", (e) => {
+    this.on(this.plot, "pointermove", (e) => {
       if (start === null) return;
       this.levels[this.nextLevel] = levelOf(this.profile, start, distanceAt(e));
       this.drawProfile();
@@ -310,8 +315,8 @@ export class DepthView {
       this.drawOverlay();
       this.drawProfile();
     };
-    this.plot.addEventListener("pointerup", finish);
-    this.plot.addEventListener("pointercancel", finish);
+    this.on(this.plot, "pointerup", finish);
+    this.on(this.plot, "pointercancel", finish);
   }
 
   showStep() {

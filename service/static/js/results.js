@@ -10,11 +10,14 @@ import { fmt } from "./plot.js";
 
 const $ = (id) => document.getElementById(id);
 let view = null;
+let cloud = null;
 let urls = [];
+let generation = 0; // a show() overtaken by the next one (the operator opened another job) stops drawing
 
 export function hide() {
-  if (view) view.destroy();
+  for (const shown of [view, cloud]) if (shown) shown.destroy();
   view = null;
+  cloud = null;
   urls.forEach(URL.revokeObjectURL);
   urls = [];
 }
@@ -31,6 +34,8 @@ function bytes(n) {
 
 export async function show([jobId]) {
   hide();
+  const mine = ++generation;
+  const current = () => mine === generation;
   const page = $("page-results");
   page.dataset.ready = "";
   $("res-job").textContent = jobId || "";
@@ -38,29 +43,45 @@ export async function show([jobId]) {
   $("report-json").textContent = "";
   $("aif-image").removeAttribute("src");
   $("step-readout").textContent = "";
+  $("cursor-readout").textContent = "Point at the map to read the height; drag to draw a profile line.";
+  for (const canvas of page.querySelectorAll("canvas")) canvas.getContext("2d").reset();
+  for (const card of page.querySelectorAll("[data-result]")) card.hidden = true;
   try {
     const job = await getJson(`jobs/${jobId}`);
+    if (!current()) return;
     $("res-status").textContent = `${job.kind} · ${job.state}` + (job.error ? `: ${job.error}` : "") +
       (job.finished_at ? ` · finished ${new Date(job.finished_at).toLocaleString()}` : "");
     $("res-status").className = `state-${job.state}`;
     const listing = await getJson(`jobs/${jobId}/results`);
+    if (!current()) return;
     downloads(jobId, listing.items);
     const names = new Set(listing.items.map((r) => r.name));
-    const status = await getJson("instrument");
+    for (const card of page.querySelectorAll("[data-result]")) {
+      card.hidden = card.dataset.result ? !names.has(card.dataset.result) : !names.size;
+    }
     const rep = names.has("report.json") ? await getJson(`jobs/${jobId}/results/report.json`) : null;
+    if (!current()) return;
     if (rep) showReport(rep);
-    const pxUm = rep ? rep.px_um : status.px_um;
+    const pxUm = rep ? rep.px_um : (await getJson("instrument")).px_um;
     if (names.has("depth.tiff")) {
       const depth = readFloatTiff(await getBuffer(`jobs/${jobId}/results/depth.tiff`));
+      if (!current()) return;
       view = new DepthView(page, depth, pxUm);
     }
-    if (names.has("all_in_focus.png")) $("aif-image").src = objectUrl(await getBlob(`jobs/${jobId}/results/all_in_focus.png`));
+    if (names.has("all_in_focus.png")) {
+      const image = await getBlob(`jobs/${jobId}/results/all_in_focus.png`);
+      if (!current()) return;
+      $("aif-image").src = objectUrl(image);
+    }
     if (names.has("points.ply") && view) {
-      const cloud = new CloudView($("cloud-canvas"), readPly(await getBuffer(`jobs/${jobId}/results/points.ply`)), view);
+      const points = readPly(await getBuffer(`jobs/${jobId}/results/points.ply`));
+      if (!current()) return;
+      cloud = new CloudView($("cloud-canvas"), points, view);
       $("cloud-zscale").onchange = (e) => cloud.setZScale(Number(e.target.value));
     }
     page.dataset.ready = "true";
   } catch (err) {
+    if (!current()) return;
     report(err);
     page.dataset.ready = "error";
   }
