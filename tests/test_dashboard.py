@@ -11,10 +11,7 @@ downloads, and the layout at laptop and tablet sizes. Screenshots go to test-art
 from __future__ import annotations
 
 import hashlib
-import math
 import re
-import shutil
-import time
 from pathlib import Path
 
 import httpx
@@ -22,14 +19,14 @@ import numpy as np
 import pytest
 import tifffile
 
-from drivers.config import load_config
-from drivers.sim import world_from_config
+from tests import test_api_jobs
 from tests.test_api_support import REPO, ServerProcess, wait_for, write_config
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
 SCREENSHOTS = REPO / "test-artifacts" / "screenshots"
-STEP_UM = 30.0
+STEP_UM = test_api_jobs.STEP_UM
+truth_um = test_api_jobs.truth_um  # the fixture: the simulator's ground truth for this module's server
 ESTOP_REASON = "emergency stop pressed on the dashboard"  # what service/static/js/app.js sends
 CHROME_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-dev-shm-usage"]
@@ -55,12 +52,6 @@ def keys(server):
 def api(server, keys):
     with server.http(keys["operator"]) as http:
         yield http
-
-
-@pytest.fixture(scope="module")
-def truth_um(server):
-    config = load_config(server.config)
-    return world_from_config(config.optics, config.simulator).height_um
 
 
 @pytest.fixture(scope="module")
@@ -421,6 +412,53 @@ def test_the_apis_validation_messages_appear_next_to_the_fields(browser, server,
     assert api.get("/api/v1/jobs").json()["total"] == before  # nothing was queued
 
 
+def test_process_an_upload_and_reprocess_a_job_from_their_forms(browser, server, keys, api, measured, tmp_path):
+    sign_in(browser, server, keys["operator"])
+    go(browser, server, "#/new", "new")
+    el(browser, '.tabs [data-kind="process"]').click()
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a stack")
+    el(browser, '#job-form [name="file"]').send_keys(str(notes))
+    set_field(browser, '#job-form [name="z_um"]', "0:6:2")
+    el(browser, "#job-form button[type=submit]").click()
+    file_message = '#job-form .field-error[data-field="file"]'
+    until(browser, lambda d: el(d, file_message).text, what="the upload's refusal")
+    assert el(browser, file_message).text == "not a TIFF or .npy file (unrecognised first bytes)"
+
+    stack = test_api_jobs._cap_stack()
+    path = tmp_path / "stack.tiff"
+    tifffile.imwrite(path, stack.stack)
+    el(browser, '#job-form [name="file"]').clear()
+    el(browser, '#job-form [name="file"]').send_keys(str(path))
+    set_field(browser, '#job-form [name="z_um"]', "-4:20:2")  # 13 heights for 15 slices
+    set_field(browser, '#job-form [name="px_um"]', stack.px_um)
+    el(browser, "#job-form button[type=submit]").click()
+    z_message = '#job-form fieldset[data-for="process"] .field-error[data-field="z_um"]'
+    until(browser, lambda d: el(d, z_message).text, what="the heights' refusal")
+    assert el(browser, z_message).text == "13 heights given for an upload of 15 slices"
+    set_field(browser, '#job-form [name="z_um"]', "-4:24:2")
+    el(browser, "#job-form button[type=submit]").click()
+    until(browser, lambda d: "#/queue/j_" in d.current_url, 30, "the queue page")
+    job_id = browser.current_url.split("#/queue/")[-1]
+    wait_for(lambda: api.get(f"/api/v1/jobs/{job_id}").json()["state"] == "succeeded", 60, "the process job")
+    assert api.get(f"/api/v1/jobs/{job_id}").json()["spec"]["z_um"] == {"start": -4.0, "stop": 24.0, "step": 2.0}
+
+    go(browser, server, "#/new", "new")
+    el(browser, '.tabs [data-kind="reprocess"]').click()
+    choose(browser, '#job-form [name="job"]', measured["id"])
+    set_field(browser, '#job-form [name="processing.window_px"]', 4)
+    el(browser, "#job-form button[type=submit]").click()
+    window_message = '#job-form .field-error[data-field="processing.window_px"]'
+    until(browser, lambda d: el(d, window_message).text, what="the window's refusal")
+    assert el(browser, window_message).text == "must be odd, got 4"
+    set_field(browser, '#job-form [name="processing.window_px"]', 7)
+    el(browser, "#job-form button[type=submit]").click()
+    until(browser, lambda d: "#/queue/j_" in d.current_url, 30, "the queue page")
+    job = wait_for(lambda: (j := api.get(f"/api/v1/jobs/{browser.current_url.split('#/queue/')[-1]}").json())
+                   ["state"] == "succeeded" and j, 60, "the reprocess job")
+    assert job["spec"]["job"] == measured["id"] and job["spec"]["processing"]["window_px"] == 7
+
+
 def test_instrument_panel_homes_moves_jogs_and_sets_light_and_camera(browser, server, keys, api):
     sign_in(browser, server, keys["operator"])
     go(browser, server, "#/instrument", "instrument")
@@ -464,7 +502,8 @@ def test_queue_cancels_jobs_and_filters_the_history(browser, server, keys, api):
     shot(browser, "queue-busy-1366x768")
     for job_id in (second, first):
         el(browser, f'#active-jobs tr[data-job="{job_id}"] .cancel').click()
-        wait_for(lambda: api.get(f"/api/v1/jobs/{job_id}").json()["state"] == "cancelled", 20, f"{job_id} cancelled")
+        wait_for(lambda job_id=job_id: api.get(f"/api/v1/jobs/{job_id}").json()["state"] == "cancelled", 20,
+                 f"{job_id} cancelled")
     choose(browser, '#history-filter [name="state"]', "cancelled")
     until(browser, lambda d: {first, second} <= {r.get_attribute("data-job") for r in els(d, "#history-jobs tr")},
           10, "the cancelled jobs in the history")
