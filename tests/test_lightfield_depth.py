@@ -135,6 +135,8 @@ def test_step_height_after_scale_calibration_on_another_step(white_and_grid):
     truth, inside = truth_on_grid(depth, surface)
     valid = depth.valid & inside
     assert valid.sum() / inside.sum() > 0.6  # coverage
+    # Upright maps on a square grid: x along columns, y along rows, both growing.
+    assert np.allclose(np.diff(depth.x_um), depth.px_um) and np.allclose(np.diff(depth.y_um), depth.px_um)
     top, bottom = valid & (truth > 30.0), valid & (truth < 30.0)
     step = np.median(depth.height_um[top]) - np.median(depth.height_um[bottom])
     # The goal is 2 %; this optics reaches 1-8 % depending on texture and range (docs/lightfield.md).

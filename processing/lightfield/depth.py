@@ -118,6 +118,11 @@ class LightFieldDepth:
     def valid(self) -> np.ndarray:
         return np.isfinite(self.height_um)
 
+    @property
+    def px_um(self) -> float:
+        """Lateral sampling of the maps (µm per pixel, the same along x and y); x and y grow with the index."""
+        return float(self.x_um[1] - self.x_um[0])
+
 
 def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometry, *,
                            range_um: tuple[float, float] | None = None, n_planes: int = 64,

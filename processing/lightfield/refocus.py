@@ -184,9 +184,9 @@ class RefocusedStack:
     views
         (H, W) float32, the smallest aperture-weighted number of EIs that reached the pixel over all planes.
     xi_origin_px, step_px
-        Pixel ``[i, j]`` is the object point ``xi = xi_origin_px + step_px * (j, i)``, where ``xi = c_ref - M X`` in
-        sensor pixels (``X`` the lateral object position, ``M`` the objective's magnification; the EIs are
-        inverted, hence the sign).
+        Pixel ``[i, j]`` is the object point ``xi = xi_origin_px - step_px * (j, i)``, where ``xi = c_ref - M X`` in
+        sensor pixels (``X`` the lateral object position, ``M`` the objective's magnification). The EIs are
+        inverted; the grid runs the other way so that the images stand upright (x grows with the column).
     reference_px
         (2,) sensor position ``c_ref`` of the reference lens.
     pitch_px
@@ -209,8 +209,8 @@ class RefocusedStack:
         """
         h, w = self.stack.shape[1:]
         um = float(pixel_um) / float(magnification)
-        x = (self.reference_px[0] - self.xi_origin_px[0] - self.step_px * np.arange(w)) * um
-        y = (self.reference_px[1] - self.xi_origin_px[1] - self.step_px * np.arange(h)) * um
+        x = (self.reference_px[0] - self.xi_origin_px[0] + self.step_px * np.arange(w)) * um
+        y = (self.reference_px[1] - self.xi_origin_px[1] + self.step_px * np.arange(h)) * um
         return x, y
 
 
@@ -333,8 +333,11 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
         stack, views = _refocus_numpy(values, eis, d, lo, (hc, wc), maps, (ho, wo))
     else:
         stack, views = _refocus_torch(values, eis, d, lo, (hc, wc), maps, (ho, wo), device)
-    return RefocusedStack(stack=stack, disparity_px=d, views=views, xi_origin_px=xi0.astype(np.float64),
-                          step_px=step, reference_px=eis.reference_px, pitch_px=pitch)
+    # Computed along +xi; handed out upright (along +X, i.e. -xi).
+    last = xi0 + step * np.array([wo - 1, ho - 1], np.float64)
+    return RefocusedStack(stack=np.ascontiguousarray(stack[:, ::-1, ::-1]), disparity_px=d,
+                          views=np.ascontiguousarray(views[::-1, ::-1]), xi_origin_px=last, step_px=step,
+                          reference_px=eis.reference_px, pitch_px=pitch)
 
 
 def _cuda_available() -> bool:
