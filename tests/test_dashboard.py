@@ -14,6 +14,7 @@ import hashlib
 import re
 from pathlib import Path
 
+import cv2
 import httpx
 import numpy as np
 import pytest
@@ -489,6 +490,14 @@ def test_instrument_panel_homes_moves_jogs_and_sets_light_and_camera(browser, se
     until(browser, lambda d: d.execute_script("return document.getElementById('live-image').naturalWidth") == 160,
           what="a snapshot")
     shot(browser, "instrument-lit-1366x768")
+    # The light's inputs follow the instrument when someone else changes it.
+    api.post("/api/v1/instrument/light", json={"channels": {"A": 10}})
+    until(browser, lambda d: el(d, '#light-channels [name="light.A"]').get_attribute("value") == "10", 10,
+          "the light's input to follow")
+    el(browser, "#save-frame").click()
+    frame = browser.downloads / "snapshot.png"
+    wait_for(lambda: frame.exists() and frame.stat().st_size > 100, 20, "the saved frame")
+    assert cv2.imread(str(frame), cv2.IMREAD_UNCHANGED).shape == (120, 160)
 
 
 def test_queue_cancels_jobs_and_filters_the_history(browser, server, keys, api):

@@ -44,10 +44,17 @@ export function onStatus(s) {
   }));
 }
 
+// The inputs follow the light (a job switches it off when it ends) unless the operator is editing them.
 function buildLight(channels) {
   const box = $("light-channels");
   const names = Object.keys(channels);
-  if (box.dataset.channels === names.join(",")) return;
+  if (box.dataset.channels === names.join(",")) {
+    for (const input of box.querySelectorAll("input")) {
+      const channel = channels[input.name.slice("light.".length)];
+      if (!input.dataset.edited) input.value = channel.on ? channel.intensity_pct : 0;
+    }
+    return;
+  }
   box.dataset.channels = names.join(",");
   box.replaceChildren(...names.map((name) => {
     const label = document.createElement("label");
@@ -58,6 +65,7 @@ function buildLight(channels) {
     input.name = `light.${name}`;
     input.dataset.needs = "operator";
     input.value = channels[name].on ? channels[name].intensity_pct : 0;
+    input.addEventListener("input", () => { input.dataset.edited = "true"; });
     label.append(input);
     return label;
   }));
@@ -92,6 +100,8 @@ async function snapshot(query = "") {
   if (liveUrl) URL.revokeObjectURL(liveUrl);
   liveUrl = URL.createObjectURL(blob);
   $("live-image").src = liveUrl;
+  $("save-frame").href = liveUrl;
+  $("save-frame").hidden = false;
   $("live-status").textContent = `Live · ${new Date().toLocaleTimeString()}`;
 }
 
@@ -143,6 +153,7 @@ $("light-form").addEventListener("submit", (event) => {
   const channels = {};
   for (const input of $("light-channels").querySelectorAll("input")) {
     channels[input.name.slice("light.".length)] = Number(input.value || 0);
+    delete input.dataset.edited;
   }
   act(event.target.closest(".card"), $("light-error"), () => postJson("instrument/light", { channels }));
 });
