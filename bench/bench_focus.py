@@ -78,23 +78,27 @@ def peak_mib(fn) -> float:
     return peak / 2**20
 
 
-def interleaved(candidates: dict, repeats: int) -> dict[str, tuple[float, float]]:
-    """Median time (s) of each candidate and median of its per-round ratio to the first candidate.
+def interleaved(candidates: dict, repeats: int) -> dict[str, tuple[float, float, float]]:
+    """Median wall time (s), median of the per-round ratio to the first candidate, and median CPU time (s).
 
     Every round runs all candidates back to back, so a burst of other work on the machine hits a round's
-    baseline and candidates alike; the per-round ratio is what the other processes disturb least.
+    baseline and candidates alike; the per-round ratio is what the other processes disturb least. The CPU
+    time (this process, all threads) is what the call itself consumed: on an idle 2-core machine the wall time
+    of a call that keeps both cores busy would be about half of it, that of a single-threaded call all of it.
     """
     for fn in candidates.values():
         fn()  # warm-up
     times = {name: [] for name in candidates}
+    cpu = {name: [] for name in candidates}
     for _ in range(repeats):
         for name, fn in candidates.items():
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
     base = times[next(iter(candidates))]
-    return {name: (statistics.median(t), statistics.median(x / b for x, b in zip(t, base)))
-            for name, t in times.items()}
+    return {name: (statistics.median(t), statistics.median(x / b for x, b in zip(t, base)),
+                   statistics.median(cpu[name])) for name, t in times.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,13 +131,17 @@ def main(argv: list[str] | None = None) -> int:
         f"(other work on the machine slows every row alike; compare ratios). A float32 frame is "
         f"{frame_mib:.2f} MiB.",
         "",
-        "| what | median time (s) | median ratio to textbook | peak traced memory (MiB) | in float32 frames |",
-        "| --- | ---: | ---: | ---: | ---: |",
+        "| what | median wall time (s) | median ratio to textbook | median CPU time (s) | peak traced memory (MiB) "
+        "| in float32 frames |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for name, (t, ratio) in results.items():
+    for name, (t, ratio, c) in results.items():
         m = memory[name]
-        lines.append(f"| {name} | {t:.3f} | {ratio:.2f} | {m:.1f} | {m / frame_mib:.0f} |")
+        lines.append(f"| {name} | {t:.3f} | {ratio:.2f} | {c:.3f} | {m:.1f} | {m / frame_mib:.0f} |")
     lines += [
+        "",
+        "CPU time is this process's, all threads: the textbook runs on one core; shape_from_focus and",
+        "edge_from_focus spread their slice loop over two threads.",
         "",
         "Goals (issue 3): full dense pipeline <= 0.15 s, EFF <= 0.05 s on this 2-core machine. The peak memory of",
         "the streaming calls does not include the input stack (the caller's); the textbook's includes its",
