@@ -13,10 +13,8 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import sys
-import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import cv2
@@ -27,11 +25,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from benchdoc import write_section  # noqa: E402
+from bench_sim import blur_baseline
+from bench_sim import versus_baseline as _versus_baseline_ms
+from benchdoc import write_section
 
-from drivers.sim import SensorModel, surfaces  # noqa: E402
-from drivers.sim.mla import MlaOptics  # noqa: E402
-from processing.lightfield import (  # noqa: E402
+from drivers.sim import SensorModel, surfaces
+from drivers.sim.mla import MlaOptics
+from processing.lightfield import (
     MlaGeometry,
     calibrate_grid,
     correct_frame,
@@ -39,24 +39,15 @@ from processing.lightfield import (  # noqa: E402
     extract_elemental_images,
     refocus,
 )
-from processing.sff import shape_from_focus  # noqa: E402
+from processing.sff import shape_from_focus
 
 FULL = (2058, 2456)
 
 
 def versus_baseline(fn, baseline, repeats: int) -> tuple[float, float, float]:
-    """Median s of ``fn`` and of ``baseline``, and the median of their per-repeat ratio."""
-    t, b, r = [], [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        t1 = time.perf_counter()
-        baseline()
-        t2 = time.perf_counter()
-        t.append(t1 - t0)
-        b.append(t2 - t1)
-        r.append((t1 - t0) / (t2 - t1))
-    return statistics.median(t), statistics.median(b), statistics.median(r)
+    """bench_sim's timing (warm-up, then ``fn`` and ``baseline`` back to back), in seconds."""
+    t_ms, b_ms, ratio = _versus_baseline_ms(fn, baseline, repeats)
+    return t_ms / 1e3, b_ms / 1e3, ratio
 
 
 def vignetted_white(optics: MlaOptics, shape, vignetting=0.4, bit_depth=8, seed=0):
@@ -82,11 +73,7 @@ def grid_errors(grid, truth, shape, pitch_px):
 
 def bench_calibration(repeats: int) -> list[str]:
     rows = []
-    blur_src = np.random.default_rng(0).random(FULL, dtype=np.float32)
-
-    def baseline():
-        cv2.GaussianBlur(blur_src, (0, 0), 2.0)
-
+    baseline = blur_baseline(FULL)
     for label, kw in (("rectangular, 43.5 px (seed 001 Table 1)", dict()),
                       ("hexagonal, 43.5 px, 1.5 deg, offset (0.37, -0.21) px",
                        dict(packing="hexagonal", rotation_deg=1.5, offset_px=(0.37, -0.21))),
@@ -95,7 +82,7 @@ def bench_calibration(repeats: int) -> list[str]:
         white, truth = vignetted_white(optics, FULL)
         grid = calibrate_grid(white)
         found, total, rms = grid_errors(grid, truth, FULL, optics.pitch_px)
-        t, b, ratio = versus_baseline(lambda: calibrate_grid(white), baseline, repeats)
+        t, _, ratio = versus_baseline(lambda white=white: calibrate_grid(white), baseline, repeats)
         rows.append(f"| {label} | {found}/{total} | {rms:.4f} | {grid.pitch_px - optics.pitch_px:+.4f} | "
                     f"{np.degrees(grid.rotation_rad) - optics.rotation_deg:+.4f} | {t:.3f} | {ratio:.0f} |")
     return [
@@ -123,11 +110,7 @@ def bench_depth_speed(repeats: int) -> list[str]:
     frame = correct_frame(raw, white=white)
     geo = geometry_of(optics)
     planes = geo.disparity_px(np.linspace(-50.0, 150.0, 64))
-    blur_src = np.random.default_rng(0).random(FULL, dtype=np.float32)
-
-    def baseline():
-        cv2.GaussianBlur(blur_src, (0, 0), 2.0)
-
+    baseline = blur_baseline(FULL)
     rows = []
     eis = extract_elemental_images(frame, grid)
     t_ext, _, r_ext = versus_baseline(lambda: extract_elemental_images(frame, grid), baseline, repeats)
@@ -135,7 +118,8 @@ def bench_depth_speed(repeats: int) -> list[str]:
                 f"{r_ext:.0f} |")
     stack = refocus(eis, planes, device="numpy")
     for device in ("numpy", "cpu") + (("cuda",) if _cuda() else ()):
-        t, _, r = versus_baseline(lambda: refocus(eis, planes, device=device), baseline, max(1, repeats // 2))
+        t, _, r = versus_baseline(lambda device=device: refocus(eis, planes, device=device), baseline,
+                                  max(1, repeats // 2))
         rows.append(f"| refocus, 64 planes -> {stack.stack.shape[1]}x{stack.stack.shape[2]} | "
                     f"{'torch ' + device if device != 'numpy' else 'numpy'} | {t:.3f} | {r:.0f} |")
     from processing.lightfield.depth import SFF_DEFAULTS
@@ -227,7 +211,7 @@ def main() -> None:
         "## Light field",
         "",
         f"Command: `.venv/bin/python bench/bench_lightfield.py --repeats {args.repeats} --threads {args.threads}` "
-        f"({datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.processor() or platform.machine()}, "
+        f"({datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs, load average {load:.1f} at the end, OpenCV/torch threads {args.threads}). Median "
         "times; time / blur = median ratio to one `cv2.GaussianBlur` (sigma 2 px) of a 2456x2058 float32 frame "
         "timed back to back with it.",

@@ -6,7 +6,12 @@ Pipeline: :func:`calibrate_grid` on a white image -> :func:`correct_frame` (dark
 all after the correction, :func:`fit_height_scale` calibrates the height scale on a known step or tilted plane.
 """
 
-from processing.lightfield.depth import LightFieldDepth, MlaGeometry, depth_from_light_field, fit_height_scale
+from processing.lightfield.depth import (
+    LightFieldDepth,
+    MlaGeometry,
+    depth_from_light_field,
+    fit_height_scale,
+)
 from processing.lightfield.grid import PACKINGS, LensletGrid, calibrate_grid
 from processing.lightfield.refocus import (
     ElementalImages,

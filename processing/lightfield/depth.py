@@ -23,7 +23,6 @@ from processing.lightfield.grid import LensletGrid
 from processing.lightfield.refocus import extract_elemental_images, refocus
 from processing.sff import FocusResult, shape_from_focus
 
-
 # Shape-from-focus settings for refocused stacks. A point is seen by ~10 EIs, so out of focus it is ghosted rather
 # than blurred: the focus curves are broad with a high floor (low "confidence" everywhere, hence no cut on it), the
 # estimates scatter over several planes (hence a wide box and outlier tests in units of many planes, and no

@@ -33,7 +33,6 @@ import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 from scipy import ndimage
 

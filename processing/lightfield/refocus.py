@@ -309,7 +309,7 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
         raise ValueError(f"device must be 'auto', 'cpu', 'numpy' or 'cuda', got {device!r}")
     if device == "auto":
         device = "cuda" if _cuda_available() else "numpy"
-    n, size, _ = eis.images.shape
+    size = eis.images.shape[1]
     half = size // 2
     pitch = eis.pitch_px
     step = pitch / float(np.abs(d).max()) if step_px is None else float(step_px)
