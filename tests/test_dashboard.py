@@ -176,6 +176,22 @@ def canvas_offset(driver, canvas, col: float, row: float, width: int, height: in
     return (round((col + 0.5) / width * rect[0] - rect[0] / 2), round((row + 0.5) / height * rect[1] - rect[1] / 2))
 
 
+def touch_drag(driver, element, start: tuple[int, int], end: tuple[int, int], steps: int = 8) -> None:
+    """A one-finger swipe, as on a tablet (touch pointer events, not mouse ones)."""
+    from selenium.webdriver.common.actions import interaction
+    from selenium.webdriver.common.actions.action_builder import ActionBuilder
+    from selenium.webdriver.common.actions.pointer_input import PointerInput
+
+    actions = ActionBuilder(driver, mouse=PointerInput(interaction.POINTER_TOUCH, "finger"))
+    finger = actions.pointer_action
+    finger.move_to(element, *start).pointer_down()
+    for i in range(1, steps + 1):
+        finger.move_to(element, round(start[0] + (end[0] - start[0]) * i / steps),
+                       round(start[1] + (end[1] - start[1]) * i / steps))
+    finger.pointer_up()
+    actions.perform()
+
+
 def drag(driver, element, start: tuple[int, int], end: tuple[int, int], steps: int = 8) -> None:
     from selenium.webdriver.common.action_chains import ActionChains
 
@@ -547,6 +563,14 @@ def test_pages_fit_laptop_and_tablet_screens_with_the_stop_in_reach(browser, ser
             assert top >= 0 and bottom <= fit["view"][1] and left >= 0 and right <= fit["view"][0], (section, fit)
             assert bottom - top >= 40, (section, fit)
             browser.execute_script("window.scrollTo(0, 0)")
+            if section == "results" and name.startswith("tablet"):
+                # With a finger: draw a profile across the map.
+                overlay = el(browser, "#depth-overlay")
+                browser.execute_script("arguments[0].scrollIntoView()", overlay)
+                size = overlay.size
+                touch_drag(browser, overlay, (round(-0.4 * size["width"]), 0), (round(0.4 * size["width"]), 0))
+                until(browser, lambda d: "µm long" in el(d, "#profile-readout").text, 10, "a profile drawn by touch")
+                browser.execute_script("window.scrollTo(0, 0)")
             shot(browser, f"{section}-{name}-{width}x{height}")
     finally:
         browser.set_window_size(1366, 768)

@@ -92,7 +92,7 @@ function update(tr, state, progress, message) {
     cancel.remove();
     const open = document.createElement("a");
     open.href = `#/results/${tr.dataset.job}`;
-    open.textContent = "Open result";
+    open.textContent = state === "succeeded" ? "Open result" : "Details";
     if (!tr.lastChild.querySelector("a")) tr.lastChild.append(open);
   }
 }
