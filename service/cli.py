@@ -56,16 +56,18 @@ def _parser() -> argparse.ArgumentParser:
     serve.set_defaults(run=_serve)
 
     keys = commands.add_parser("keys", help="API keys of a data directory (run on the instrument PC)")
-    keys.add_argument("--data-dir", default=os.environ.get("OMM3D_DATA_DIR", "data"))
     key_commands = keys.add_subparsers(title="key commands")
     create = key_commands.add_parser("create", help="print a new key (shown once)")
-    create.add_argument("role", choices=["viewer", "operator", "admin"])
+    create.add_argument("--role", required=True, choices=["viewer", "operator", "admin"])
     create.add_argument("--label", default="", help="who or what the key is for")
     create.set_defaults(run=_keys_create)
-    key_commands.add_parser("list", help="every key's id, role and label").set_defaults(run=_keys_list)
+    listing = key_commands.add_parser("list", help="every key's id, role and label")
+    listing.set_defaults(run=_keys_list)
     revoke = key_commands.add_parser("revoke", help="revoke a key by id")
     revoke.add_argument("key_id")
     revoke.set_defaults(run=_keys_revoke)
+    for key_command in (create, listing, revoke):
+        key_command.add_argument("--data-dir", default=os.environ.get("OMM3D_DATA_DIR", "data"))
 
     measure = commands.add_parser("measure", help="submit a job spec to a running service, follow it, download")
     _service_options(measure)

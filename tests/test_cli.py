@@ -142,11 +142,11 @@ def test_keys_measure_and_jobs_against_a_running_service(tmp_path):
     data_dir = tmp_path / "data"
     server = ServerProcess(data_dir, write_config(tmp_path / "head.toml")).start()
     try:
-        created = omm3d("keys", "--data-dir", str(data_dir), "create", "operator", "--label", "cell 4 MES")
+        created = omm3d("keys", "create", "--role", "operator", "--label", "cell 4 MES", "--data-dir", str(data_dir))
         assert created.returncode == 0, created.stderr
         secret = created.stdout.split()[0]
         key_id = created.stdout.split("(id ")[1].split(",")[0]
-        listed = omm3d("keys", "--data-dir", str(data_dir), "list").stdout
+        listed = omm3d("keys", "list", "--data-dir", str(data_dir)).stdout
         assert any(line.startswith(key_id) and "operator" in line and "cell 4 MES" in line
                    for line in listed.splitlines())
 
@@ -167,7 +167,7 @@ def test_keys_measure_and_jobs_against_a_running_service(tmp_path):
         bad = omm3d("measure", "--url", server.url, "--key", secret, '{"kind": "zsweep", "z_um": [0, 5]}')
         assert bad.returncode == 1 and "z_um" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
-        revoked = omm3d("keys", "--data-dir", str(data_dir), "revoke", key_id)
+        revoked = omm3d("keys", "revoke", key_id, "--data-dir", str(data_dir))
         assert revoked.returncode == 0
         refused = omm3d("jobs", "--url", server.url, "--key", secret)
         assert refused.returncode == 1 and f"API key {key_id} was revoked" in refused.stderr
