@@ -25,6 +25,7 @@ References
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,6 +38,7 @@ from processing.focus import MEASURES, check_image, check_window, focus_measure
 from processing.guided import guided_filter
 
 INTERPOLATIONS = ("gaussian", "quadratic", "none")
+AGGREGATIONS = ("box", "afva")
 MAX_SLICES = int(np.iinfo(np.uint16).max)
 
 # Focus values are floored here before the logarithm of the Gaussian fit: a perfectly flat, noiseless region has
@@ -258,6 +260,9 @@ class FocusResult:
         (H, W) bool, points removed by the outlier test (valid peak, but off the local surface).
     options
         The options used, including defaults, so the result documents itself.
+    aggregation
+        With ``aggregation='afva'``: the AFVA run's training and inference times (s), device, training crop and
+        tile count and final loss (see :class:`processing.afva.AfvaResult`); empty for box aggregation.
     """
 
     depth_um: np.ndarray
@@ -267,6 +272,7 @@ class FocusResult:
     depth_raw_um: np.ndarray
     outliers: np.ndarray
     options: dict[str, Any] = field(default_factory=dict)
+    aggregation: dict[str, Any] = field(default_factory=dict)
 
     @property
     def valid(self) -> np.ndarray:
@@ -277,7 +283,7 @@ class FocusResult:
 _DEFAULTS: dict[str, Any] = dict(
     measure="tenengrad", window=5, interpolation="gaussian", interp_step=1,
     confidence_window=15, min_confidence=0.45, refine=True, guided_radius=8, guided_eps=0.05, guided_subsample=4,
-    outlier_steps=1.0, discontinuity_steps=2.5,
+    outlier_steps=1.0, discontinuity_steps=2.5, aggregation="box", afva_epochs=100, afva_seed=0, afva_device="auto",
 )
 
 
@@ -306,6 +312,17 @@ def _check_options(options: dict[str, Any]) -> dict[str, Any]:
     if not float(opts["guided_eps"]) > 0:
         raise ValueError(f"guided_eps must be positive, got {opts['guided_eps']!r}")
     check_window(opts["confidence_window"], "confidence_window")
+    if opts["aggregation"] not in AGGREGATIONS:
+        raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {opts['aggregation']!r}")
+    e = opts["afva_epochs"]
+    if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 1:
+        raise ValueError(f"afva_epochs must be a positive integer, got {e!r}")
+    if isinstance(opts["afva_seed"], bool) or not isinstance(opts["afva_seed"], (int, np.integer)):
+        raise ValueError(f"afva_seed must be an integer, got {opts['afva_seed']!r}")
+    if opts["aggregation"] == "afva":
+        from processing.afva import resolve_device  # torch is imported only when AFVA is asked for
+
+        resolve_device(opts["afva_device"])
     for name in ("outlier_steps", "discontinuity_steps"):
         if opts[name] is not None and not float(opts[name]) > 0:
             raise ValueError(f"{name} must be positive or None, got {opts[name]!r}")
@@ -341,6 +358,8 @@ class FocusAccumulator:
         self._dense: _PeakTracker | None = None
         self._edge: _PeakTracker | None = None
         self._image_sum: np.ndarray | None = None
+        # AFVA's network takes the whole stack, so with it the accumulator keeps every slice.
+        self._slices: list[np.ndarray] | None = [] if self.options["aggregation"] == "afva" else None
 
     @property
     def z_um(self) -> np.ndarray:
@@ -395,6 +414,8 @@ class FocusAccumulator:
         if self.edges:
             self._edge.add(scores[1], None)
             cv2.accumulate(image, self._image_sum)
+        if self._slices is not None:
+            self._slices.append(np.array(image, copy=True))
         self._z.append(z)
 
     def _checked_z(self) -> np.ndarray:
@@ -402,20 +423,25 @@ class FocusAccumulator:
             raise ValueError("no slices added yet")
         return check_z(self._z)
 
-    def result(self) -> FocusResult:
-        """Finish the sweep: interpolate, build the all-in-focus image, refine. The accumulator stays usable."""
+    def result(self, progress: Callable[[float, float], None] | None = None) -> FocusResult:
+        """Finish the sweep: interpolate, build the all-in-focus image, refine. The accumulator stays usable.
+
+        ``progress(fraction, eta_s)`` is called during AFVA training (see
+        :func:`processing.afva.aggregate_focus_volume`); box aggregation does not call it.
+        """
         z = self._checked_z()
         opts = self.options
-        tr = self._dense
-        depth_raw, frac, ok = tr.locate(z, opts["interpolation"])
-        aif = tr.blend(frac)
+        box = self._dense
         with np.errstate(divide="ignore", invalid="ignore"):
-            peakness = np.where(tr.best > 0, 1.0 - (tr.total / np.float32(tr.count)) / tr.best, 0.0)
+            peakness = np.where(box.best > 0, 1.0 - (box.total / np.float32(box.count)) / box.best, 0.0)
         # On a textureless patch the per-pixel ratio fluctuates with the noise and a few pixels always look
         # peaked, but their neighbourhood average stays low; next to texture the average is high while the
         # pixel's own curve, lit only by defocused spill, is flat. The smaller of the two catches both.
         peakness = peakness.astype(np.float32)
         conf = np.clip(np.minimum(peakness, box_mean(peakness, opts["confidence_window"])), 0.0, 1.0)
+        tr, info = (box, {}) if opts["aggregation"] == "box" else self._afva_tracker(progress)
+        depth_raw, frac, ok = tr.locate(z, opts["interpolation"])
+        aif = tr.blend(frac)
         valid = ok & (conf >= opts["min_confidence"])
         outliers = np.zeros(valid.shape, bool)
         if opts["refine"] and valid.any():
@@ -425,7 +451,25 @@ class FocusAccumulator:
         else:
             depth = np.where(valid, depth_raw, np.nan).astype(np.float32)
         return FocusResult(depth_um=depth, confidence=conf, all_in_focus=aif.astype(np.float32),
-                           index=tr.index.copy(), depth_raw_um=depth_raw, outliers=outliers, options=dict(opts))
+                           index=tr.index.copy(), depth_raw_um=depth_raw, outliers=outliers, options=dict(opts),
+                           aggregation=info)
+
+    def _afva_tracker(self, progress) -> tuple[_PeakTracker, dict[str, Any]]:
+        """Peak tracker over the AFVA volume, the network trained on the kept slices with the box winner-take-all
+        as its coarse depth X0 (seed 001 Sect. 2.1). The confidence stays the box focus curve's: it says whether
+        the point has texture to measure, which aggregation cannot create."""
+        from processing.afva import aggregate_focus_volume
+
+        opts = self.options
+        stack = np.stack(self._slices)
+        res = aggregate_focus_volume(stack, self._dense.index, epochs=opts["afva_epochs"], seed=opts["afva_seed"],
+                                     device=opts["afva_device"], progress=progress)
+        tr = _PeakTracker(self._shape, opts["interp_step"], self._dtype, keep_sum=False)
+        for k in range(stack.shape[0]):
+            tr.add(res.volume[k], stack[k])
+        info = dict(method="afva", train_s=res.train_s, infer_s=res.infer_s, device=res.device,
+                    crop_px=list(res.crop_px), tiles=res.tiles, final_loss=res.losses[-1], **res.options)
+        return tr, info
 
 
 def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarray, dtype: np.dtype, dz_um: float,
@@ -522,6 +566,18 @@ def shape_from_focus(stack: np.ndarray, z_um: Any, **options: Any) -> FocusResul
     discontinuity_steps : float or None, default 2.5
         Where the depth jumps by more than this many Z steps within 3x3 pixels, points within half a focus
         window of the jump are removed; None keeps them.
+    aggregation : {'box', 'afva'}, default 'box'
+        How the focus volume is aggregated before the winner-take-all: the ``window`` box, or the adaptive focus
+        volume aggregation network of seed 001, trained on this stack without ground truth with the box
+        winner-take-all as its coarse depth (:func:`processing.afva.aggregate_focus_volume`; interpolation,
+        all-in-focus image, confidence and refinement are the same). AFVA keeps the whole stack in memory and
+        costs seconds to minutes of training (see docs/afva.md).
+    afva_epochs : int, default 100
+        AFVA training epochs (seed 001: 100).
+    afva_seed : int, default 0
+        Seed of the AFVA weights and training noise; the same seed gives the same result on the same device.
+    afva_device : str, default 'auto'
+        ``'auto'`` (CUDA when present, else CPU), ``'cpu'``, ``'cuda'`` or ``'cuda:N'``.
 
     Returns
     -------
