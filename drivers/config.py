@@ -93,8 +93,23 @@ class MlaConfig(_Section):
 
     pitch_um: float = Field(150.0, gt=0)
     focal_length_um: float = Field(5600.0, gt=0)
+    # 5 f: each object point is seen by about ten elemental images. At 3 f only about 2 x 2 see it and the
+    # refocused planes differ by ghosting rather than by blur (docs/lightfield.md measures both).
+    image_distance_um: float = Field(28000.0, gt=0, description="Main lens's intermediate image to the MLA.")
     packing: Literal["rectangular", "hexagonal"] = "rectangular"
     rotation_deg: float = 0.0
+
+    @model_validator(mode="after")
+    def _lenslets_focus(self) -> "MlaConfig":
+        if self.image_distance_um <= self.focal_length_um:
+            raise ValueError(f"optics.mla.image_distance_um ({self.image_distance_um}) must exceed "
+                             f"optics.mla.focal_length_um ({self.focal_length_um}) for the lenslets to focus")
+        return self
+
+    @property
+    def gap_um(self) -> float:
+        """Lenslet-to-sensor distance that focuses the intermediate image (thin-lens equation)."""
+        return 1.0 / (1.0 / self.focal_length_um - 1.0 / self.image_distance_um)
 
 
 class OpticsConfig(_Section):

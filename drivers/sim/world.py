@@ -231,12 +231,13 @@ def world_from_config(optics, simulator) -> SimWorld:
     if optics.kind == "autostereoscopic":
         from drivers.sim.mla import MlaOptics
 
-        mla = optics.mla
+        from drivers.config import MlaConfig
+
+        mla = optics.mla or MlaConfig()
         head = MlaOptics(
             na=optics.na, magnification=optics.magnification, sensor_pixel_um=optics.sensor_pixel_um,
-            wavelength_um=optics.wavelength_um,
-            **({} if mla is None else {"pitch_um": mla.pitch_um, "focal_length_um": mla.focal_length_um,
-                                       "packing": mla.packing, "rotation_deg": mla.rotation_deg}),
+            wavelength_um=optics.wavelength_um, pitch_um=mla.pitch_um, focal_length_um=mla.focal_length_um,
+            image_distance_um=mla.image_distance_um, packing=mla.packing, rotation_deg=mla.rotation_deg,
         )
         # Texture finer than a lenslet resolves would leave the EIs blank: twice the lenslet-view blur.
         texture_scale_um = 2.0 * head.lenslet_view_optics().diffraction_sigma_um
