@@ -9,7 +9,7 @@ from scipy import ndimage
 from ._checks import check_burst
 
 # Pre-smoothing for the refinement: aliasing makes frames differ by more than a translation; a sigma of one
-# input pixel damps the aliased band so it biases the estimate less (measured on simulated bursts, docs/superres.md).
+# input pixel damps the aliased band so it biases the estimate less (0.0053 -> 0.0038 px RMS, docs/superres.md).
 _SMOOTH_SIGMA_PX = 1.0
 # Below this phase-correlation peak the two frames do not share enough content to be registered.
 _MIN_RESPONSE = 0.05
