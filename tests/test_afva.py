@@ -20,13 +20,7 @@ from processing.sff import FocusAccumulator, shape_from_focus
 SHAPE = (32, 32)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # On a CPU shared with other suites, two OpenMP threads spin against each other: one is several times faster.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @cache
