@@ -6,7 +6,9 @@ accuracy of full training runs against box aggregation is measured by bench/benc
 
 from __future__ import annotations
 
+import sys
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +18,9 @@ from drivers.sim import render_focus_stack, surfaces
 from processing.afva import HALO_PX, AfvaNet, aggregate_focus_volume, resolve_device
 from processing.focus import sobel_energy
 from processing.sff import FocusAccumulator, shape_from_focus
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from bench_afva import scores  # noqa: E402
 
 SHAPE = (32, 32)
 
@@ -103,6 +108,23 @@ def test_training_lowers_the_loss_and_moves_the_depth_towards_the_coarse_map():
     soft_depth = (k * r.volume).sum(axis=0)
     untrained = trained(1, 0)
     assert np.abs(soft_depth - x0).mean() < np.abs((k * untrained.volume).sum(axis=0) - x0).mean()
+
+
+def test_against_ground_truth_afva_aggregates_better_but_refinement_evens_it_out():
+    # 40 epochs on the 11 x 32 x 32 pyramids (bench/bench_afva.py runs 100 on larger scenes; docs/afva.md).
+    fs = sweep()
+    box = shape_from_focus(fs.stack, fs.z_um)
+    afva = shape_from_focus(fs.stack, fs.z_um, aggregation="afva", afva_epochs=40, afva_device="cpu")
+    box_raw, afva_raw = scores(box.depth_raw_um, fs.height_um, 3.0), scores(afva.depth_raw_um, fs.height_um, 3.0)
+    # Before refinement (interpolated winner-take-all): fewer gross errors and a less bumpy surface than box
+    # aggregation (measured: RMSE 0.53 vs 0.63 steps, bumpiness 1.6 vs 4.8).
+    assert afva_raw["rmse"] < 0.9 * box_raw["rmse"]
+    assert afva_raw["bumpiness"] < 0.5 * box_raw["bumpiness"]
+    # After the same refinement AFVA keeps more points but is not more accurate than box aggregation (measured:
+    # RMSE 0.56 vs 0.47 steps, coverage 0.93 vs 0.87): the guided filter already removes what AFVA removes.
+    box_ref, afva_ref = scores(box.depth_um, fs.height_um, 3.0), scores(afva.depth_um, fs.height_um, 3.0)
+    assert afva_ref["coverage"] > box_ref["coverage"]
+    assert afva_ref["rmse"] < 1.3 * box_ref["rmse"]
 
 
 def test_progress_reports_a_rising_fraction_and_a_time_estimate():
