@@ -147,17 +147,22 @@ class _SpecBase(Model):
         return value
 
 
-class ZSweepSpec(_SpecBase):
-    """Acquire a focus stack on the instrument and process it."""
+class CaptureSettings(Model):
+    """Camera and light settings of a job that takes frames; unset ones take the configuration's."""
 
-    kind: Literal["zsweep"] = "zsweep"
-    z_um: ZPositions
     exposure_us: float | None = Field(None, gt=0, description="Exposure time, µs; the configured one if unset.")
     gain_db: float | None = Field(None, ge=0, description="Analog gain, dB; the configured one if unset.")
     light: dict[str, Annotated[float, Field(ge=0, le=100)]] | None = Field(
         None, description="Intensity per LED channel, %, e.g. `{\"A\": 40}`; other channels off. "
                           "Unset: the configuration's light.default_intensity_pct (A at 50 % by default).")
     settle_s: float | None = Field(None, ge=0, le=10, description="Extra wait after on-target, s; configured if unset.")
+
+
+class ZSweepSpec(_SpecBase, CaptureSettings):
+    """Acquire a focus stack on the instrument and process it."""
+
+    kind: Literal["zsweep"] = "zsweep"
+    z_um: ZPositions
 
     model_config = {"json_schema_extra": {"examples": [
         {"kind": "zsweep", "z_um": {"start": 0, "stop": 200, "step": 6}, "exposure_us": 2000,
@@ -190,10 +195,100 @@ class ReprocessSpec(_SpecBase):
     ]}}
 
 
-JobSpec = Annotated[Union[ZSweepSpec, ProcessSpec, ReprocessSpec], Field(discriminator="kind")]
+MAX_FRAMES = 64
+"""Most frames one snapshot, burst or white image may average or fuse."""
+
+FixedZ = Annotated[float | None, Field(None, description="Stage height to take the frames at, µm; unset: where the "
+                                                         "stage is.")]
+
+
+def _frames(default: int, low: int, what: str):
+    return Field(default, ge=low, le=MAX_FRAMES, description=what)
+
+
+class CalibrateMlaSpec(CaptureSettings):
+    """Calibrate the micro-lens array: average a white (flat-field) image, find the lenslet grid, store it as the
+    next calibration version (``GET /api/v1/calibrations/mla``). A white, featureless target must be under the lens
+    (the simulated instrument places one for the duration of the job)."""
+
+    kind: Literal["calibrate_mla"] = "calibrate_mla"
+    frames: int = _frames(8, 1, "Frames averaged into the white image.")
+    z_um: FixedZ
+    packing: Literal["auto", "rectangular", "hexagonal"] = Field(
+        "auto", description="Expected lenslet packing; `auto` takes what the image shows.")
+    gap_um: float | None = Field(
+        None, gt=0, description="MLA-to-sensor distance, µm, stored with the grid for disparity -> height; unset: "
+                                "the design value for an intermediate image at 3 focal lengths (1.5 f).")
+
+    model_config = {"json_schema_extra": {"examples": [{"kind": "calibrate_mla", "frames": 8, "light": {"A": 60}}]}}
+
+
+class _LightFieldSpec(CaptureSettings):
+    z_um: FixedZ
+    range_um: tuple[float, float] | None = Field(
+        None, description="Heights to search, µm relative to the stage's focal plane, (low, high); unset: "
+                          "disparities within +-20 % of the focal plane's.")
+    n_planes: int = Field(64, ge=8, le=128, description="Refocused planes, evenly spaced in disparity.")
+    processing: ProcessingOptions = Field(
+        default_factory=ProcessingOptions, description="Shape-from-focus options for the refocused stack "
+                                                       "(the `eff_*` options do not apply).")
+
+    @field_validator("range_um")
+    @classmethod
+    def _range_ordered(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
+        if value is not None and not (math.isfinite(value[0]) and math.isfinite(value[1]) and value[0] < value[1]):
+            raise ValueError(f"must be two finite heights (low, high) with low < high, got {list(value)}")
+        return value
+
+    @field_validator("processing")
+    @classmethod
+    def _no_edges(cls, value: ProcessingOptions) -> ProcessingOptions:
+        if value.eff_upper is not None or value.eff_lower is not None:
+            raise ValueError("eff_upper/eff_lower apply to Z-sweeps (edge from focus), not to light-field depth")
+        return value
+
+
+class SnapshotSpec(_LightFieldSpec):
+    """One raw frame (or the average of a few) on the autostereoscopic head -> refocusing + depth with the current
+    MLA calibration. Needs a ``calibrate_mla`` job first (409 otherwise)."""
+
+    kind: Literal["snapshot"] = "snapshot"
+    frames: int = _frames(1, 1, "Frames averaged into the light-field frame.")
+
+    model_config = {"json_schema_extra": {"examples": [
+        {"kind": "snapshot", "range_um": [-30, 90], "n_planes": 64},
+        {"kind": "snapshot", "frames": 4, "light": {"A": 40}},
+    ]}}
+
+
+class BurstSpec(_LightFieldSpec):
+    """A burst at a fixed height, registered (inter-frame offsets in ``report.json``) and super-resolved; on the
+    autostereoscopic head the enhanced frame is refocused into depth (``range_um``, ``n_planes``, ``processing``
+    apply only there)."""
+
+    kind: Literal["burst"] = "burst"
+    frames: int = _frames(4, 2, "Frames in the burst.")
+    interval_s: float = Field(0.0, ge=0, le=1, description="Wait between frames, s (0: as fast as the camera).")
+    scale: int = Field(2, ge=2, le=4, description="Output pixels per input pixel.")
+    method: Literal["bicubic", "classical", "network"] = Field(
+        "classical", description="`bicubic` frame 0 alone (reference), `classical` registration + MAP fusion, "
+                                 "`network` seed 000's network (docs/superres.md).")
+    max_shift_px: float | None = Field(None, gt=0, description="Largest inter-frame offset accepted, px; default a "
+                                                               "quarter of the shorter side.")
+
+    model_config = {"json_schema_extra": {"examples": [
+        {"kind": "burst", "frames": 4, "scale": 2, "method": "classical"},
+    ]}}
+
+
+_SPECS = (ZSweepSpec, ProcessSpec, ReprocessSpec, CalibrateMlaSpec, SnapshotSpec, BurstSpec)
+JobSpec = Annotated[Union[_SPECS], Field(discriminator="kind")]
 """Everything ``POST /api/v1/jobs`` accepts."""
 
-HARDWARE_KINDS = frozenset({"zsweep"})
+JOB_KINDS = tuple(spec.model_fields["kind"].default for spec in _SPECS)
+"""The ``kind`` of every job spec, in the order of :data:`JobSpec`."""
+
+HARDWARE_KINDS = frozenset({"zsweep", "calibrate_mla", "snapshot", "burst"})
 """Kinds that need the instrument (and so wait for it); the others run on stored data."""
 
 
@@ -222,7 +317,8 @@ class Job(Model):
     """A job as the API reports it."""
 
     id: str = Field(description="Job id, `j_` + 12 hex digits.", examples=["j_5d1c0a9e3b21"])
-    kind: str = Field(description="The spec's kind: `zsweep`, `process`, `reprocess`.")
+    kind: str = Field(description="The spec's kind: `zsweep`, `process`, `reprocess`, `calibrate_mla`, `snapshot`, "
+                                  "`burst`.")
     state: JobState = Field(description="queued, running, succeeded, failed, cancelled, or interrupted (the "
                                         "service stopped while it ran).")
     spec: JobSpec = Field(description="The spec as accepted, defaults filled in.")

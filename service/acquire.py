@@ -1,4 +1,4 @@
-"""Z-sweep acquisition on the instrument, writing the raw data as it goes.
+"""Acquisition on the instrument (Z-sweeps, and frames at one height), writing the raw data as it goes.
 
 Each frame is written atomically as ``raw/frame_KKKK.tiff``, then described by one line appended (and fsynced) to
 ``raw/slices.jsonl``: target, position read back, timestamps, applied exposure. ``raw/acquisition.json`` holds the
@@ -12,20 +12,24 @@ from __future__ import annotations
 import json
 import os
 import time
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import tifffile
 
 from api_schemas import ZSweepSpec, z_positions
+from api_schemas.jobs import CaptureSettings
 from drivers.errors import DeviceError
 from drivers.instrument import EmergencyStopped, Instrument
 from service.files import atomic_path, write_json
 
 ACQUISITION_FILE = "acquisition.json"
 SLICES_FILE = "slices.jsonl"
+LIGHT_SETTLE_S = 0.01
+"""Wait after switching the light before the first exposure (ten rise-time constants of the LED model)."""
 
 
 class JobCancelled(Exception):
@@ -95,6 +99,57 @@ def read_raw(raw_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     return stack, np.array([s["z_um"] for s in slices], dtype=np.float64)
 
 
+@contextmanager
+def _recorded(instrument: Instrument, writer: RawWriter) -> Iterator[None]:
+    """Records in ``writer`` why an acquisition stopped, reporting an emergency stop as the operator's reason."""
+    try:
+        yield
+    except DeviceError as exc:
+        if instrument.emergency_stopped and not isinstance(exc, EmergencyStopped):
+            # After an emergency stop the stage or camera usually fails too (aborted move, stopped acquisition);
+            # the operator's reason is the one to report.
+            try:
+                instrument.check_not_stopped()
+            except EmergencyStopped as stop:
+                writer.finish(complete=False, reason=str(stop))
+                raise stop from exc
+        writer.finish(complete=False, reason=str(exc))
+        raise
+    except BaseException as exc:
+        writer.finish(complete=False, reason=str(exc) or type(exc).__name__)
+        raise
+    writer.finish(complete=True)
+
+
+def _prepare(head: Instrument, spec: CaptureSettings, warn: Callable[[str], None]) -> float:
+    """Reference the stage if needed, apply camera settings and light; returns the timeout for one frame, s."""
+    stage, config = head.stage, head.config
+    if not stage.is_referenced():
+        warn("the stage was not referenced; it was homed before the acquisition")
+        stage.home(timeout_s=config.stage.home_timeout_s)
+    settings = head.camera.configure(exposure_us=spec.exposure_us, gain_db=spec.gain_db)
+    # A measurement in the dark measures nothing: without a `light` in the spec, the configured default.
+    head.light.apply(spec.light if spec.light is not None else config.light.default_intensity_pct)
+    # The LEDs rise after being switched (the simulated ones with a 1 ms time constant): a frame taken at once,
+    # before any move, would be dimmer than the rest.
+    time.sleep(LIGHT_SETTLE_S)
+    return config.camera.timeout_s + settings.exposure_us * 1e-6
+
+
+def _travel_timeout_s(head: Instrument, z_um: float) -> float:
+    """Start the move to ``z_um``; returns the time it may take (twice the travel time, plus the reply timeout)."""
+    distance_um = abs(z_um - head.stage.position_um())
+    head.stage.move_to(z_um)
+    return head.config.stage.timeout_s + 2.0 * distance_um / head.stage.velocity_um_s()
+
+
+def _settle(head: Instrument, spec: CaptureSettings) -> None:
+    if spec.settle_s is not None:
+        time.sleep(spec.settle_s)
+    else:
+        head.settle()
+
+
 def acquire_zsweep(
     instrument: Instrument,
     job_id: str,
@@ -112,56 +167,64 @@ def acquire_zsweep(
     and ``writer`` records why the sweep stopped.
     """
     targets = z_positions(spec.z_um)
-    try:
-        with instrument.session(job_id) as head:
-            stage, camera, config = head.stage, head.camera, head.config
-            if not stage.is_referenced():
-                warn("the stage was not referenced; it was homed before the sweep")
-                stage.home(timeout_s=config.stage.home_timeout_s)
-            settings = camera.configure(exposure_us=spec.exposure_us, gain_db=spec.gain_db)
-            # A sweep in the dark measures nothing: without a `light` in the spec, the configured default.
-            light = spec.light if spec.light is not None else head.config.light.default_intensity_pct
-            head.light.apply(light)
-            frame_timeout_s = config.camera.timeout_s + settings.exposure_us * 1e-6
-
-            def start_move(z_um: float) -> float:
-                """Start the move; returns the time it may take (twice the travel time, plus the reply timeout)."""
-                distance_um = abs(z_um - stage.position_um())
-                stage.move_to(z_um)
-                return config.stage.timeout_s + 2.0 * distance_um / stage.velocity_um_s()
-
-            move_timeout_s = start_move(targets[0])
-            for index, z_target in enumerate(targets):
-                if cancelled():
-                    raise JobCancelled(f"cancelled after {index} of {len(targets)} slices")
-                head.check_not_stopped()
-                stage.wait_on_target(move_timeout_s)
-                head.check_not_stopped()
-                if spec.settle_s is not None:
-                    time.sleep(spec.settle_s)
-                else:
-                    head.settle()
-                frame = camera.grab(1, timeout_s=frame_timeout_s)[0]
-                head.check_not_stopped()
-                z_um = stage.position_um()
-                # The next move runs while this frame is written and handed to processing.
-                if index + 1 < len(targets):
-                    move_timeout_s = start_move(targets[index + 1])
-                record = writer.add(index, z_target, z_um, frame)
-                on_slice(record, frame.image)
-    except DeviceError as exc:
-        if instrument.emergency_stopped and not isinstance(exc, EmergencyStopped):
-            # After an emergency stop the stage or camera usually fails too (aborted move, stopped acquisition);
-            # the operator's reason is the one to report.
-            try:
-                instrument.check_not_stopped()
-            except EmergencyStopped as stop:
-                writer.finish(complete=False, reason=str(stop))
-                raise stop from exc
-        writer.finish(complete=False, reason=str(exc))
-        raise
-    except BaseException as exc:
-        writer.finish(complete=False, reason=str(exc) or type(exc).__name__)
-        raise
-    writer.finish(complete=True)
+    with _recorded(instrument, writer), instrument.session(job_id) as head:
+        frame_timeout_s = _prepare(head, spec, warn)
+        move_timeout_s = _travel_timeout_s(head, targets[0])
+        for index, z_target in enumerate(targets):
+            if cancelled():
+                raise JobCancelled(f"cancelled after {index} of {len(targets)} slices")
+            head.check_not_stopped()
+            head.stage.wait_on_target(move_timeout_s)
+            head.check_not_stopped()
+            _settle(head, spec)
+            frame = head.camera.grab(1, timeout_s=frame_timeout_s)[0]
+            head.check_not_stopped()
+            z_um = head.stage.position_um()
+            # The next move runs while this frame is written and handed to processing.
+            if index + 1 < len(targets):
+                move_timeout_s = _travel_timeout_s(head, targets[index + 1])
+            record = writer.add(index, z_target, z_um, frame)
+            on_slice(record, frame.image)
     return writer.slices
+
+
+def acquire_frames(
+    instrument: Instrument,
+    job_id: str,
+    spec: CaptureSettings,
+    count: int,
+    writer: RawWriter,
+    cancelled: Callable[[], bool],
+    warn: Callable[[str], None],
+    *,
+    z_um: float | None = None,
+    interval_s: float = 0.0,
+    on_frame: Callable[[int], None] = lambda index: None,
+    scene: Callable[[], AbstractContextManager] = nullcontext,
+) -> np.ndarray:
+    """``count`` frames at one stage height (``z_um``, or where the stage is), each written to ``writer``.
+
+    ``interval_s`` is waited between frames; ``scene`` is entered once the hardware is held and left before it is
+    released (the simulated instrument uses it to put a white target under the lens). Returns the frames
+    (count, H, W) in the camera's dtype. Raises as :func:`acquire_zsweep`.
+    """
+    frames = []
+    with _recorded(instrument, writer), instrument.session(job_id) as head, scene():
+        frame_timeout_s = _prepare(head, spec, warn)
+        if z_um is not None:
+            head.stage.wait_on_target(_travel_timeout_s(head, z_um))
+            head.check_not_stopped()
+        _settle(head, spec)
+        for index in range(count):
+            if cancelled():
+                raise JobCancelled(f"cancelled after {index} of {count} frames")
+            if index and interval_s:
+                time.sleep(interval_s)
+            head.check_not_stopped()
+            frame = head.camera.grab(1, timeout_s=frame_timeout_s)[0]
+            head.check_not_stopped()
+            position_um = head.stage.position_um()
+            writer.add(index, position_um if z_um is None else z_um, position_um, frame)
+            frames.append(frame.image)
+            on_frame(index)
+    return np.stack(frames)

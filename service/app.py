@@ -15,7 +15,7 @@ from service.events import EventBus
 from service.files import DataDir
 from service.limits import BodyLimit
 from service.queue import JobQueue
-from service.routers import health, jobs, keys, uploads
+from service.routers import calibrations, health, jobs, keys, uploads
 from service.routers import instrument as instrument_routes
 from service.store import Store
 from service.versions import software_version
@@ -61,7 +61,7 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
     app.state.service = Service(store=store, data=data, instrument=instrument, bus=bus, queue=job_queue,
                                 max_upload_bytes=max_upload_bytes)
     errors.install(app)
-    for module in (health, jobs, uploads, instrument_routes, keys):
+    for module in (health, jobs, uploads, instrument_routes, keys, calibrations):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(instrument_routes.config_router, prefix=API_PREFIX)
     app.add_middleware(BodyLimit, prefix=f"{API_PREFIX}/uploads", max_bytes=max_upload_bytes)

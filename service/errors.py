@@ -11,12 +11,12 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from api_schemas.jobs import JOB_KINDS as _JOB_KINDS
 from drivers.errors import DeviceError, DeviceTimeout
 from drivers.instrument import EmergencyStopped, InstrumentBusy
 from service.auth import AuthError
 from service.store import IdempotencyConflict
 
-_JOB_KINDS = ("zsweep", "process", "reprocess")
 _Z_TAGS = ("range", "list")
 
 

@@ -37,6 +37,11 @@ def _options(options: ProcessingOptions, names: dict[str, str]) -> dict:
     return {name: getattr(options, field) for field, name in names.items() if getattr(options, field) is not None}
 
 
+def sff_options(options: ProcessingOptions) -> dict:
+    """The set shape-from-focus options, under :func:`processing.sff.shape_from_focus`'s names."""
+    return _options(options, _SFF_OPTIONS)
+
+
 def run_info(job: JobRecord, px_um: float, instrument: Instrument) -> dict:
     """Everything needed to reproduce a job: its settings, the instrument configuration, software versions."""
     identity: dict[str, str] = {}
@@ -86,7 +91,7 @@ class Pipeline:
         self.px_um = px_um
         self.results_dir = results_dir
         self.info = info
-        self._accumulator = FocusAccumulator(edges="eff" in self.outputs, **_options(options, _SFF_OPTIONS))
+        self._accumulator = FocusAccumulator(edges="eff" in self.outputs, **sff_options(options))
         self._processing_s = 0.0
         self._first_slice_at: float | None = None
         self._last_slice_at = 0.0
@@ -115,7 +120,7 @@ class Pipeline:
             if not dense.valid.any():
                 warn("no point could be measured (no texture in focus?): depth.png and points.ply were not written")
             if self.options.step_height is not None:
-                summary["step_height"] = _step_height(dense.depth_um, self.options, warn)
+                summary["step_height"] = step_height(dense.depth_um, self.options, warn)
         elif self.options.step_height is not None:
             warn("step_height needs the sff output; it was not computed")
         if "eff" in self.outputs:
@@ -135,27 +140,10 @@ class Pipeline:
         return [self._record(job_id, name, description) for name, description in written]
 
     def _record(self, job_id: str, name: str, description: str) -> ResultRecord:
-        path = self.results_dir / name
-        media_type = _MEDIA_TYPES.get(path.suffix) or mimetypes.guess_type(name)[0] or "application/octet-stream"
-        return ResultRecord(job_id=job_id, name=name, media_type=media_type, size_bytes=path.stat().st_size,
-                            sha256=sha256_of(path), description=description)
+        return result_record(self.results_dir, job_id, name, description)
 
     def _write_dense(self, dense: FocusResult) -> list[tuple[str, str]]:
-        out = self.results_dir
-        out.mkdir(parents=True, exist_ok=True)
-        export.write_tiff(out / "depth.tiff", dense.depth_um, unit="um")
-        export.write_tiff(out / "confidence.tiff", dense.confidence)
-        export.write_png(out / "all_in_focus.png", dense.all_in_focus)
-        files = [("depth.tiff", "Height map, float32 µm, NaN where invalid."),
-                 ("confidence.tiff", "Confidence of every point, float32 0..1."),
-                 ("all_in_focus.png", "All-in-focus image.")]
-        if dense.valid.any():
-            export.write_depth_png(out / "depth.png", dense.depth_um, self.px_um)
-            points, intensity = export.depth_to_points(dense.depth_um, self.px_um, dense.all_in_focus)
-            export.write_ply(out / "points.ply", points, intensity)
-            files += [("depth.png", "False-colour height map with colour bar (µm) and scale bar."),
-                      ("points.ply", "Point cloud of the valid points: x, y, z in µm, intensity; binary PLY.")]
-        return files
+        return write_height_maps(self.results_dir, dense.depth_um, dense.confidence, dense.all_in_focus, self.px_um)
 
     def _write_edges(self) -> tuple[dict, list[tuple[str, str]]]:
         edges = edge_from_focus(self._accumulator, **_options(self.options, _EFF_OPTIONS))
@@ -169,14 +157,50 @@ class Pipeline:
         return summary, [("edges.ply", "Edge points (edge from focus): x, y, z in µm, intensity; binary PLY.")]
 
 
-def _dense_summary(dense: FocusResult) -> dict:
-    valid = dense.valid
-    depth = dense.depth_um[valid]
+def result_record(results_dir: Path, job_id: str, name: str, description: str) -> ResultRecord:
+    """The results-listing entry of a written file (size, SHA-256, media type)."""
+    path = results_dir / name
+    media_type = _MEDIA_TYPES.get(path.suffix) or mimetypes.guess_type(name)[0] or "application/octet-stream"
+    return ResultRecord(job_id=job_id, name=name, media_type=media_type, size_bytes=path.stat().st_size,
+                        sha256=sha256_of(path), description=description)
+
+
+def write_height_maps(out: Path, depth_um: np.ndarray, confidence: np.ndarray, all_in_focus: np.ndarray,
+                      px_um: float, origin_um: tuple[float, float] = (0.0, 0.0)) -> list[tuple[str, str]]:
+    """depth.tiff, confidence.tiff, all_in_focus.png and, when any point is valid, depth.png and points.ply
+    (x, y of pixel (0, 0) at ``origin_um``); returns (name, description) of each file written."""
+    out.mkdir(parents=True, exist_ok=True)
+    export.write_tiff(out / "depth.tiff", depth_um, unit="um")
+    export.write_tiff(out / "confidence.tiff", confidence)
+    export.write_png(out / "all_in_focus.png", all_in_focus)
+    files = [("depth.tiff", "Height map, float32 µm, NaN where invalid."),
+             ("confidence.tiff", "Confidence of every point, float32 0..1."),
+             ("all_in_focus.png", "All-in-focus image.")]
+    if np.isfinite(depth_um).any():
+        export.write_depth_png(out / "depth.png", depth_um, px_um)
+        points, intensity = export.depth_to_points(depth_um, px_um, all_in_focus)
+        points[:, :2] += np.asarray(origin_um, np.float64)
+        export.write_ply(out / "points.ply", points, intensity)
+        files += [("depth.png", "False-colour height map with colour bar (µm) and scale bar."),
+                  ("points.ply", "Point cloud of the valid points: x, y, z in µm, intensity; binary PLY.")]
+    return files
+
+
+def depth_summary(depth_um: np.ndarray, confidence: np.ndarray) -> dict:
+    """Valid fraction, height statistics and mean confidence of a height map."""
+    valid = np.isfinite(depth_um)
+    depth = depth_um[valid]
     return {
         "valid_fraction": round(float(valid.mean()), 6),
         "depth_um": {"min": float(depth.min()), "max": float(depth.max()), "mean": float(depth.mean()),
                      "median": float(np.median(depth))} if depth.size else None,
-        "mean_confidence": round(float(dense.confidence.mean()), 6),
+        "mean_confidence": round(float(confidence.mean()), 6),
+    }
+
+
+def _dense_summary(dense: FocusResult) -> dict:
+    return {
+        **depth_summary(dense.depth_um, dense.confidence),
         "outliers_removed": int(dense.outliers.sum()),
         "options": {k: v for k, v in dense.options.items()},
     }
@@ -191,7 +215,7 @@ def _region(depth_um: np.ndarray, region: Region, name: str) -> np.ndarray:
     return values[np.isfinite(values)]
 
 
-def _step_height(depth_um: np.ndarray, options: ProcessingOptions, warn: Callable[[str], None]) -> dict | None:
+def step_height(depth_um: np.ndarray, options: ProcessingOptions, warn: Callable[[str], None]) -> dict | None:
     spec = options.step_height
     reference = _region(depth_um, spec.reference, "reference")
     measure = _region(depth_um, spec.measure, "measure")

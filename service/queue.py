@@ -17,6 +17,7 @@ import queue as stdqueue
 import threading
 import time
 import traceback
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Callable
 
@@ -24,19 +25,24 @@ import numpy as np
 from pydantic import TypeAdapter
 
 from api_schemas import HARDWARE_KINDS, JobSpec, ProcessSpec, ReprocessSpec, ZSweepSpec, z_positions
+from api_schemas.jobs import BurstSpec, CalibrateMlaSpec, SnapshotSpec
 from drivers.config import CalibrationConfig
 from drivers.errors import DeviceError
 from drivers.instrument import EmergencyStopped, Instrument
-from service.acquire import JobCancelled, RawWriter, acquire_zsweep, read_raw
+from service import lightfield
+from service.acquire import JobCancelled, RawWriter, acquire_frames, acquire_zsweep, read_raw
+from service.calibrations import MlaCalibration, MlaCalibrations, NoCalibration
 from service.events import EventBus
 from service.files import DataDir, write_json
-from service.pipeline import Pipeline, run_info
+from service.pipeline import Pipeline, result_record, run_info
 from service.stacks import load_stack
 from service.store import JobRecord, Store
 
 log = logging.getLogger("omm3d.queue")
 SPEC = TypeAdapter(JobSpec)
 OFFLINE_KINDS = frozenset({"process", "reprocess"})
+FRAME_SPECS = (CalibrateMlaSpec, SnapshotSpec, BurstSpec)
+"""Kinds that take frames at one height (rather than a Z-sweep) and process them once all are in."""
 
 # Share of the overall progress that acquisition takes in a Z-sweep; the rest is finishing the processing.
 _ACQUISITION_SHARE = 0.9
@@ -84,6 +90,7 @@ class JobQueue:
         self.data = data
         self.instrument = instrument
         self.bus = bus
+        self.calibrations = MlaCalibrations(data.root / "calibrations" / "mla")
         self.stopping = False
         self._wake = threading.Condition()
         self._running: dict[str, JobContext] = {}
@@ -171,6 +178,9 @@ class JobQueue:
             px_um, calibration = self.instrument.config.optics.px_um, self.instrument.config.calibration
         info = run_info(context.job, px_um, self.instrument)
         write_json(job_dir / "job.json", info)
+        if isinstance(spec, FRAME_SPECS):
+            self._run_frames(context, spec, job_dir, info)
+            return
         try:
             pipeline = Pipeline(spec.outputs, spec.processing, px_um, job_dir / "results", info, calibration)
         except ValueError as exc:
@@ -200,15 +210,90 @@ class JobQueue:
             context.finish("cancelled", f"{exc}; raw data is kept")
         except DeviceError as exc:
             consumer.abort()
-            reason = f"emergency stop: {self.instrument.emergency_reason}" if isinstance(exc, EmergencyStopped) \
-                else str(exc)
-            context.finish("failed", f"{reason}; {len(writer.slices)} of {total} slices were acquired and are kept "
-                                     "as raw data; stage stop and light off were commanded")
+            context.finish("failed", self._device_failure(exc, len(writer.slices), total, "slices"))
         except BaseException:
             consumer.abort()
             raise
         else:
             consumer.close()
+
+    def _device_failure(self, exc: DeviceError, done: int, total: int, what: str) -> str:
+        reason = f"emergency stop: {self.instrument.emergency_reason}" if isinstance(exc, EmergencyStopped) \
+            else str(exc)
+        return (f"{reason}; {done} of {total} {what} were acquired and are kept as raw data; stage stop and light "
+                "off were commanded")
+
+    def _run_frames(self, context: JobContext, spec: CalibrateMlaSpec | SnapshotSpec | BurstSpec, job_dir: Path,
+                    info: dict) -> None:
+        """Frames at one height, then calibration, light-field depth or super-resolution (:mod:`service.lightfield`).
+
+        The processing runs on the hardware worker after the instrument is released; these jobs take few frames.
+        """
+        config = self.instrument.config
+        calibration: MlaCalibration | None = None
+        if not isinstance(spec, BurstSpec) or lightfield.is_autostereoscopic(config):
+            if not lightfield.is_autostereoscopic(config):
+                context.finish("failed", f"{spec.kind} needs the autostereoscopic camera; this instrument's optics "
+                                         f"are {config.optics.kind!r}")
+                return
+            if isinstance(spec, (SnapshotSpec, BurstSpec)):
+                try:
+                    calibration = self.calibrations.current()
+                except NoCalibration as exc:
+                    context.finish("failed", str(exc))
+                    return
+        total = spec.frames
+        context.job.total = total
+        context.progress("acquiring", 0, total, 0.0)
+        writer = RawWriter(job_dir / "raw", header={"job": context.id, "kind": spec.kind, "z_target_um": spec.z_um})
+        world = self.instrument.simulator
+        scene = (lambda: lightfield.simulated_white_target(world)) \
+            if isinstance(spec, CalibrateMlaSpec) and world is not None else nullcontext
+        try:
+            frames = acquire_frames(
+                self.instrument, context.id, spec, total, writer, context.cancelled, context.warn, z_um=spec.z_um,
+                interval_s=spec.interval_s if isinstance(spec, BurstSpec) else 0.0, scene=scene,
+                on_frame=lambda i: context.progress("acquiring", i + 1, total, _ACQUISITION_SHARE * (i + 1) / total))
+        except JobCancelled as exc:
+            context.finish("cancelled", f"{exc}; raw data is kept")
+            return
+        except DeviceError as exc:
+            context.finish("failed", self._device_failure(exc, len(writer.slices), total, "frames"))
+            return
+        context.progress("processing", total, total, _ACQUISITION_SHARE)
+        z_read_um = float(np.mean([s.z_um for s in writer.slices]))
+        z_um = config.calibration.z_scale * z_read_um + config.calibration.z_offset_um
+        results = job_dir / "results"
+        started = time.perf_counter()
+        summary: dict = {"z_um": z_um, "frames": total}
+        try:
+            if isinstance(spec, CalibrateMlaSpec):
+                grid, white, geometry = lightfield.calibrate(frames, spec, config)
+                record = self.calibrations.save(grid, white, geometry, job=context.id, frames=total)
+                results.mkdir(parents=True, exist_ok=True)
+                grid.save(results / "grid.json")
+                summary["calibration"] = record
+                files = [("grid.json", f"Lenslet grid of calibration {record['version']} (now current).")]
+            elif isinstance(spec, SnapshotSpec):
+                summary["lightfield"], files = lightfield.snapshot(frames, calibration, spec, z_um, results,
+                                                                   context.warn)
+            else:
+                timestamps_ns = [record.frame["timestamp_ns"] for record in writer.slices]
+                summary["burst"], files = lightfield.burst(frames, timestamps_ns, spec, calibration, z_um, results,
+                                                           context.warn)
+        except (ValueError, FileNotFoundError) as exc:
+            context.finish("failed", f"processing failed: {exc}; raw data is kept")
+            return
+        if calibration is not None:
+            summary["mla_calibration"] = lightfield.calibration_summary(calibration.record)
+        summary["timings_s"] = {"processing": round(time.perf_counter() - started, 4)}
+        write_json(results / "report.json", {"job": context.id, "kind": spec.kind, **summary,
+                                             "spec": spec.model_dump(mode="json"), "run": info})
+        files.append(("report.json", "Summary numbers, timings, all settings, instrument and software versions."))
+        context.progress("writing", total, total, _ACQUISITION_SHARE)
+        for name, description in files:
+            self.store.add_result(result_record(results, context.id, name, description))
+        context.finish("succeeded")
 
     def _run_offline(self, context: JobContext, spec: ProcessSpec | ReprocessSpec, pipeline: Pipeline) -> None:
         if isinstance(spec, ProcessSpec):

@@ -100,9 +100,11 @@ def test_roles_decide_what_a_key_may_do(server, client):
 
 # -- validation --------------------------------------------------------------------------------------------------
 BAD_REQUESTS = [
-    ({"kind": "burst", "z_um": [0, 1, 2]},
-     "kind: unknown job kind 'burst'; known kinds: 'zsweep', 'process', 'reprocess'"),
-    ({"z_um": [0, 1, 2]}, "kind: missing; one of 'zsweep', 'process', 'reprocess' is required"),
+    ({"kind": "hologram", "z_um": [0, 1, 2]},
+     "kind: unknown job kind 'hologram'; known kinds: 'zsweep', 'process', 'reprocess', 'calibrate_mla', "
+     "'snapshot', 'burst'"),
+    ({"z_um": [0, 1, 2]},
+     "kind: missing; one of 'zsweep', 'process', 'reprocess', 'calibrate_mla', 'snapshot', 'burst' is required"),
     ({"kind": "zsweep", "z_um": {"start": 0, "stop": 200, "step": 0}}, "z_um.step: Input should be greater than 0"),
     ({"kind": "zsweep", "z_um": {"start": 10, "stop": 10, "step": 1}},
      "z_um: the range gives 1 slice(s); at least 3 are needed"),

@@ -12,7 +12,9 @@ from fastapi.responses import FileResponse, StreamingResponse
 from api_schemas import (MIN_SLICES, Job, JobPage, JobSpec, JobState, ProcessSpec, ReprocessSpec, ResultFile,
                          ResultList, ZSweepSpec, z_positions)
 from api_schemas.common import error_responses
+from api_schemas.jobs import BurstSpec, CalibrateMlaSpec, CaptureSettings, SnapshotSpec
 from service.acquire import SLICES_FILE, read_slices
+from service.calibrations import NO_CALIBRATION
 from service.deps import Service, operator, service, viewer
 from service.errors import ApiError
 from service.files import safe_name
@@ -32,6 +34,12 @@ _EXAMPLES = {
                           "outputs": ["sff", "eff"]}},
     "reprocess": {"summary": "Process a finished job's raw data again",
                   "value": {"kind": "reprocess", "job": "j_5d1c0a9e3b21", "processing": {"window_px": 5}}},
+    "calibrate_mla": {"summary": "Calibrate the micro-lens array on a white target",
+                      "value": {"kind": "calibrate_mla", "frames": 8, "light": {"A": 60}}},
+    "snapshot": {"summary": "Light-field depth from one frame (needs an MLA calibration)",
+                 "value": {"kind": "snapshot", "range_um": [-30, 90], "n_planes": 64}},
+    "burst": {"summary": "Burst of 4 frames, registered and super-resolved x2",
+              "value": {"kind": "burst", "frames": 4, "scale": 2, "method": "classical"}},
 }
 
 
@@ -61,14 +69,30 @@ def _check_regions(spec: ZSweepSpec | ProcessSpec, width: int, height: int) -> N
                            field=f"processing.step_height.{name}")
 
 
-def _check_feasible(svc: Service, spec: ZSweepSpec | ProcessSpec | ReprocessSpec) -> None:
+def _check_frame_job(svc: Service, spec: CalibrateMlaSpec | SnapshotSpec | BurstSpec) -> None:
+    """The light-field kinds need the autostereoscopic camera, and all but the calibration a stored grid."""
+    optics = svc.instrument.config.optics.kind
+    if optics != "autostereoscopic" and not isinstance(spec, BurstSpec):
+        raise ApiError(422, f"{spec.kind} needs the autostereoscopic camera; this instrument's optics are "
+                            f"{optics!r}", field="kind")
+    if optics == "autostereoscopic" and not isinstance(spec, CalibrateMlaSpec) \
+            and svc.queue.calibrations.current_record() is None:
+        raise ApiError(409, NO_CALIBRATION)
+
+
+def _check_feasible(svc: Service, spec: JobSpec) -> None:
     """What the schema cannot know: the stage's travel, the light's channels, the image size, the upload's
     slices, the raw data."""
-    if isinstance(spec, ZSweepSpec):
-        roi = svc.instrument.camera.settings().roi
-        _check_regions(spec, roi.width, roi.height)
+    if isinstance(spec, CaptureSettings):
+        if isinstance(spec, ZSweepSpec):
+            roi = svc.instrument.camera.settings().roi
+            _check_regions(spec, roi.width, roi.height)
+            heights = z_positions(spec.z_um)
+        else:
+            _check_frame_job(svc, spec)
+            heights = [] if spec.z_um is None else [spec.z_um]
         low, high = svc.instrument.stage.travel_um()
-        outside = [z for z in z_positions(spec.z_um) if not low <= z <= high]
+        outside = [z for z in heights if not low <= z <= high]
         if outside:
             raise ApiError(422, f"{len(outside)} height(s) outside the stage's travel {low:g}..{high:g} µm, "
                                 f"e.g. {outside[0]:g} µm", field="z_um")
@@ -108,8 +132,8 @@ def submit(
     key: KeyRecord = Depends(operator),
     svc: Service = Depends(service),
 ) -> Job:
-    """Queue a measurement (`zsweep`) or a processing job (`process`, `reprocess`). Answers 202 with the job;
-    follow it at `events_url` or poll `url`."""
+    """Queue a measurement (`zsweep`; `calibrate_mla`, `snapshot` and `burst` at one height) or a processing job
+    (`process`, `reprocess`). Answers 202 with the job; follow it at `events_url` or poll `url`."""
     _check_feasible(svc, spec)
     payload = spec.model_dump(mode="json")
     idempotency = None

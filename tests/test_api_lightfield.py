@@ -1,0 +1,239 @@
+"""The light-field job kinds through a real server on a simulated micro-lens-array head: ``calibrate_mla`` (grid
+against the simulator's lenslets, versioned storage), ``snapshot`` (depth against the ground truth, the calibration
+version recorded), and the errors when a calibration or the MLA is missing.
+
+The simulator's default MLA design images the focal plane at a = 3 f, where a point is seen by ~2 x 2 elemental
+images and refocusing cannot tell planes apart (docs/lightfield.md). These tests use a = 5 f (~10 views), as the
+light-field tests do; the configuration has no key for it yet, so the server process gets it from a
+``sitecustomize`` on its PYTHONPATH, and the calibration job is told the matching gap (1.25 f).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+
+import numpy as np
+import pytest
+import tifffile
+
+from drivers.config import load_config
+from drivers.sim import mla as sim_mla
+from drivers.sim.world import world_from_config
+from test_api_support import REPO, ServerProcess, wait_for, write_config
+
+FOCAL_UM = 5600.0
+IMAGE_DISTANCE_UM = 5 * FOCAL_UM
+GAP_UM = 1.0 / (1.0 / FOCAL_UM - 1.0 / IMAGE_DISTANCE_UM)  # 7000 µm
+STEP_UM = 60.0
+
+MLA_CONFIG = """
+name = "test MLA head"
+[camera]
+exposure_us = 4000
+[stage]
+velocity_um_s = 5000
+settle_s = 0.0
+[optics]
+kind = "autostereoscopic"
+magnification = 5.0
+[simulator]
+surface = "step"
+height_um = {height_um}
+sensor_width = 640
+sensor_height = 480
+seed = 3
+"""
+
+SITECUSTOMIZE = f"""
+import dataclasses, sys
+sys.path.insert(0, {str(REPO)!r})
+from drivers.sim import mla
+
+@dataclasses.dataclass(frozen=True)
+class _Optics(mla.MlaOptics):
+    image_distance_um: float = {IMAGE_DISTANCE_UM!r}
+
+mla.MlaOptics = _Optics
+"""
+
+
+@dataclasses.dataclass(frozen=True)
+class _Optics(sim_mla.MlaOptics):
+    image_distance_um: float = IMAGE_DISTANCE_UM
+
+
+def start_mla_server(tmp_path, monkeypatch, height_um: float = STEP_UM) -> ServerProcess:
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(SITECUSTOMIZE, encoding="utf-8")
+    monkeypatch.setenv("PYTHONPATH", str(site))
+    config = tmp_path / "mla.toml"
+    config.write_text(MLA_CONFIG.format(height_um=height_um), encoding="utf-8")
+    return ServerProcess(tmp_path / "data", config).start()
+
+
+@pytest.fixture(scope="module")
+def mla_server(tmp_path_factory):
+    monkeypatch = pytest.MonkeyPatch()
+    server = start_mla_server(tmp_path_factory.mktemp("mla"), monkeypatch)
+    yield server
+    server.stop()
+    monkeypatch.undo()
+
+
+@pytest.fixture(scope="module")
+def world(mla_server):
+    """The server's simulated world, built here from the same configuration and optics (for the ground truth)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(sim_mla, "MlaOptics", _Optics)
+        return world_from_config(*_sections(load_config(mla_server.config)))
+
+
+def _sections(config):
+    return config.optics, config.simulator
+
+
+@pytest.fixture(scope="module")
+def client(mla_server):
+    with mla_server.http() as http:
+        yield http
+
+
+def run_job(client, spec: dict, timeout_s: float = 120.0) -> dict:
+    answer = client.post("/api/v1/jobs", json=spec)
+    assert answer.status_code == 202, answer.text
+    job_id = answer.json()["id"]
+    return wait_for(lambda: (j := client.get(f"/api/v1/jobs/{job_id}").json())["state"] not in ("queued", "running")
+                    and j, timeout_s, f"job {job_id}")
+
+
+def result(client, job: dict, name: str) -> bytes:
+    answer = client.get(f"{job['results_url']}/{name}")
+    assert answer.status_code == 200, (name, answer.text)
+    return answer.content
+
+
+def truth_on_map(world, report: dict, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """True heights at the depth map's points, and the mask of points on the sensor's field. The map lies on the
+    refocused object grid: column c at x = origin_x + c px_um (µm on the part), likewise rows."""
+    px = (report["origin_um"][0] + report["px_um"] * np.arange(shape[1])) / world.px_um
+    py = (report["origin_um"][1] + report["px_um"] * np.arange(shape[0])) / world.px_um
+    inside = ((px >= 0) & (px <= world.sensor_width - 1))[None, :] & ((py >= 0) & (py <= world.sensor_height - 1))[:, None]
+    ix = np.clip(np.rint(px).astype(int), 0, world.sensor_width - 1)
+    iy = np.clip(np.rint(py).astype(int), 0, world.sensor_height - 1)
+    return world.height_um[iy[:, None], ix[None, :]], inside
+
+
+def test_snapshot_before_any_calibration_is_refused(client):
+    assert client.get("/api/v1/calibrations/mla").json() == {"current": None, "items": []}
+    answer = client.post("/api/v1/jobs", json={"kind": "snapshot"})
+    assert answer.status_code == 409
+    assert answer.json()["detail"] == "no MLA calibration: run a calibrate_mla job"
+    # A burst on this head refocuses too, so it needs the grid as well.
+    answer = client.post("/api/v1/jobs", json={"kind": "burst"})
+    assert answer.status_code == 409 and answer.json()["detail"] == "no MLA calibration: run a calibrate_mla job"
+
+
+def test_calibrate_then_snapshot_against_ground_truth(client, mla_server, world):
+    first = run_job(client, {"kind": "calibrate_mla", "frames": 4, "gap_um": GAP_UM})
+    assert first["state"] == "succeeded", first
+    report = json.loads(result(client, first, "report.json"))
+    calibration = report["calibration"]
+    assert calibration["version"].startswith("mla-0001-") and calibration["job"] == first["id"]
+    truth = world.renderer.grid
+    assert calibration["grid"]["pitch_px"] == pytest.approx(truth.pitch_px, abs=0.02)
+    assert calibration["grid"]["packing"] == "rectangular"
+    assert abs(calibration["grid"]["rotation_deg"]) < 0.05
+    assert calibration["geometry"]["gap_um"] == pytest.approx(GAP_UM)
+    grid = json.loads(result(client, first, "grid.json"))
+    found = np.asarray(grid["centers_px"])
+    # Every lenslet wholly on the sensor is found, each within a small fraction of a pixel of the simulator's.
+    interior = truth.centres_px[(truth.centres_px[:, 0] > truth.pitch_px)
+                                & (truth.centres_px[:, 0] < world.sensor_width - 1 - truth.pitch_px)
+                                & (truth.centres_px[:, 1] > truth.pitch_px)
+                                & (truth.centres_px[:, 1] < world.sensor_height - 1 - truth.pitch_px)]
+    distance = np.linalg.norm(interior[:, None, :] - found[None, :, :], axis=2).min(axis=1)
+    assert np.sqrt(np.mean(distance ** 2)) < 0.05
+
+    # A second calibration is a new version; the history keeps both and the newest is current.
+    second = run_job(client, {"kind": "calibrate_mla", "frames": 2, "gap_um": GAP_UM})
+    assert second["state"] == "succeeded", second
+    version = json.loads(result(client, second, "report.json"))["calibration"]["version"]
+    assert version.startswith("mla-0002-")
+    stored = sorted(p.name for p in (mla_server.data_dir / "calibrations" / "mla").iterdir())
+    assert stored == ["0001", "0002", "current.json"]
+    listing = client.get("/api/v1/calibrations/mla").json()
+    assert listing["current"] == version
+    assert [c["version"] for c in listing["items"]] == [version, calibration["version"]]
+    assert listing["items"][1]["grid"] == calibration["grid"] and listing["items"][0]["white_frames"] == 2
+
+    snap = run_job(client, {"kind": "snapshot", "range_um": [-0.5 * STEP_UM, 1.5 * STEP_UM], "n_planes": 48})
+    assert snap["state"] == "succeeded", snap
+    names = {r["name"] for r in client.get(snap["results_url"]).json()["items"]}
+    assert {"depth.tiff", "confidence.tiff", "depth.png", "all_in_focus.png", "points.ply", "report.json"} <= names
+    report = json.loads(result(client, snap, "report.json"))
+    assert report["mla_calibration"]["version"] == version
+    lf = report["lightfield"]
+    depth = tifffile.imread(io.BytesIO(result(client, snap, "depth.tiff")))
+    assert depth.dtype == np.float32
+    truth_um, inside = truth_on_map(world, lf, depth.shape)
+    valid = np.isfinite(depth) & inside
+    assert valid.sum() / inside.sum() > 0.4  # coverage (docs/lightfield.md: ~50-70 % at this view count)
+    error = depth[valid] - truth_um[valid]
+    assert np.sqrt(np.mean(error ** 2)) < 0.4 * STEP_UM
+    assert np.median(np.abs(error)) < 0.2 * STEP_UM
+    top, bottom = valid & (truth_um > STEP_UM / 2), valid & (truth_um < STEP_UM / 2)
+    step = np.median(depth[top]) - np.median(depth[bottom])
+    print(f"snapshot: coverage {valid.sum() / inside.sum():.3f}, RMSE {np.sqrt(np.mean(error ** 2)):.1f} um, "
+          f"median |error| {np.median(np.abs(error)):.1f} um, step {step:.1f} um of {STEP_UM}")
+    assert step == pytest.approx(STEP_UM, rel=0.2)  # uncalibrated height scale (design data)
+
+
+def test_burst_on_the_mla_head_refocuses_the_enhanced_frame(client, world):
+    # Runs after the calibration above (module order); bicubic keeps it fast, the fusion is tested in
+    # tests/test_api_burst.py.
+    job = run_job(client, {"kind": "burst", "frames": 2, "scale": 2, "method": "bicubic",
+                           "range_um": [-0.5 * STEP_UM, 1.5 * STEP_UM], "n_planes": 32})
+    assert job["state"] == "succeeded", job
+    report = json.loads(result(client, job, "report.json"))
+    assert report["burst"]["enhanced_shape"] == [960, 1280]
+    assert report["mla_calibration"]["version"].startswith("mla-0002-")
+    lf = report["burst"]["lightfield"]
+    # The refocused grid's step is in enhanced pixels, each half a sensor pixel.
+    assert lf["px_um"] == pytest.approx(lf["options"]["step_px"] * 3.45 / 2 / 5.0)
+    depth = tifffile.imread(io.BytesIO(result(client, job, "depth.tiff")))
+    truth_um, inside = truth_on_map(world, lf, depth.shape)
+    valid = np.isfinite(depth) & inside
+    assert valid.sum() / inside.sum() > 0.3
+    error = depth[valid] - truth_um[valid]
+    print(f"MLA burst (bicubic x2): coverage {valid.sum() / inside.sum():.3f}, "
+          f"RMSE {np.sqrt(np.mean(error ** 2)):.1f} um, median |error| {np.median(np.abs(error)):.1f} um")
+    assert np.median(np.abs(error)) < 0.3 * STEP_UM
+
+
+def test_light_field_bad_input(client):
+    answer = client.post("/api/v1/jobs", json={"kind": "snapshot", "range_um": [90, -30]})
+    assert answer.status_code == 422 and answer.json()["errors"][0]["field"] == "range_um"
+    answer = client.post("/api/v1/jobs", json={"kind": "snapshot", "n_planes": 4})
+    assert answer.status_code == 422 and answer.json()["errors"][0]["field"] == "n_planes"
+    answer = client.post("/api/v1/jobs", json={"kind": "snapshot", "processing": {"eff_upper": 0.8}})
+    assert answer.status_code == 422 and "apply to Z-sweeps" in answer.json()["detail"]
+    answer = client.post("/api/v1/jobs", json={"kind": "calibrate_mla", "frames": 0})
+    assert answer.status_code == 422 and answer.json()["errors"][0]["field"] == "frames"
+    answer = client.post("/api/v1/jobs", json={"kind": "calibrate_mla", "z_um": 1e9})
+    assert answer.status_code == 422 and answer.json()["errors"][0]["field"] == "z_um"
+
+
+def test_light_field_kinds_need_the_mla_head(tmp_path):
+    server = ServerProcess(tmp_path / "data", write_config(tmp_path / "small.toml")).start()
+    try:
+        with server.http() as http:
+            for kind in ("calibrate_mla", "snapshot"):
+                answer = http.post("/api/v1/jobs", json={"kind": kind})
+                assert answer.status_code == 422, answer.text
+                assert answer.json()["detail"] == (f"kind: {kind} needs the autostereoscopic camera; this "
+                                                   "instrument's optics are 'microscope'")
+    finally:
+        server.stop()
