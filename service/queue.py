@@ -230,18 +230,19 @@ class JobQueue:
         The processing runs on the hardware worker after the instrument is released; these jobs take few frames.
         """
         config = self.instrument.config
+        autostereoscopic = lightfield.is_autostereoscopic(config)
+        if not autostereoscopic and not isinstance(spec, BurstSpec):
+            context.finish("failed", f"{spec.kind} needs the autostereoscopic camera; this instrument's optics are "
+                                     f"{config.optics.kind!r}")
+            return
         calibration: MlaCalibration | None = None
-        if not isinstance(spec, BurstSpec) or lightfield.is_autostereoscopic(config):
-            if not lightfield.is_autostereoscopic(config):
-                context.finish("failed", f"{spec.kind} needs the autostereoscopic camera; this instrument's optics "
-                                         f"are {config.optics.kind!r}")
+        if autostereoscopic and not isinstance(spec, CalibrateMlaSpec):
+            # Checked at submission too; here for a calibration store changed since (e.g. restored backup).
+            try:
+                calibration = self.calibrations.current()
+            except NoCalibration as exc:
+                context.finish("failed", str(exc))
                 return
-            if isinstance(spec, (SnapshotSpec, BurstSpec)):
-                try:
-                    calibration = self.calibrations.current()
-                except NoCalibration as exc:
-                    context.finish("failed", str(exc))
-                    return
         total = spec.frames
         context.job.total = total
         context.progress("acquiring", 0, total, 0.0)
