@@ -29,6 +29,11 @@ _DESIGN_GAP_OVER_F = 1.5
 
 Files = list[tuple[str, str]]
 
+MLA_REGISTRATION_WARNING = (
+    "autostereoscopic burst: the gaps between the elemental images do not move with the part, and registering "
+    "whole frames pulls the offsets towards zero (in the simulator a fraction of the true shift of the EI "
+    "content), so the reported offsets and the fusion are not reliable on this head yet")
+
 
 def is_autostereoscopic(config: InstrumentConfig) -> bool:
     return config.optics.kind == "autostereoscopic"
@@ -119,6 +124,7 @@ def burst(frames: np.ndarray, timestamps_ns: list[int], spec: BurstSpec, calibra
     if calibration is not None:
         # The pupil pattern of the EIs does not move with the part; dividing it out leaves the moving content.
         frames = np.stack([correct_frame(f, white=calibration.white) for f in frames])
+        warn(MLA_REGISTRATION_WARNING)
     offsets = register(frames, max_shift_px=spec.max_shift_px)
     spread = float(np.ptp(offsets, axis=0).max())
     if spread < MIN_USEFUL_SPREAD_PX:

@@ -192,14 +192,17 @@ def test_calibrate_then_snapshot_against_ground_truth(client, mla_server, world)
 
 
 def test_burst_on_the_mla_head_refocuses_the_enhanced_frame(client, world):
-    # Runs after the calibration above (module order); bicubic keeps it fast, the fusion is tested in
-    # tests/test_api_burst.py.
+    # Bicubic keeps it fast; the fusion is tested in tests/test_api_burst.py.
+    if client.get("/api/v1/calibrations/mla").json()["current"] is None:
+        assert run_job(client, {"kind": "calibrate_mla", "frames": 2, "gap_um": GAP_UM})["state"] == "succeeded"
+    current = client.get("/api/v1/calibrations/mla").json()["current"]
     job = run_job(client, {"kind": "burst", "frames": 2, "scale": 2, "method": "bicubic",
                            "range_um": [-0.5 * STEP_UM, 1.5 * STEP_UM], "n_planes": 32})
     assert job["state"] == "succeeded", job
     report = json.loads(result(client, job, "report.json"))
     assert report["burst"]["enhanced_shape"] == [960, 1280]
-    assert report["mla_calibration"]["version"].startswith("mla-0002-")
+    assert any(w.startswith("autostereoscopic burst: the gaps between the elemental images") for w in job["warnings"])
+    assert report["mla_calibration"]["version"] == current
     lf = report["burst"]["lightfield"]
     # The refocused grid's step is in enhanced pixels, each half a sensor pixel.
     assert lf["px_um"] == pytest.approx(lf["options"]["step_px"] * 3.45 / 2 / 5.0)
