@@ -24,8 +24,6 @@ from service.pipeline import depth_summary, sff_options, step_height, write_heig
 
 # Offsets spanning less than this (input px) sample the scene at one phase: fusing adds nothing over one frame.
 MIN_USEFUL_SPREAD_PX = 0.1
-# The design the simulator uses when no gap is given: intermediate image at a = 3 f, so g = 1 / (1/f - 1/3f).
-_DESIGN_GAP_OVER_F = 1.5
 
 Files = list[tuple[str, str]]
 
@@ -43,7 +41,7 @@ def design_geometry(config: InstrumentConfig, gap_um: float | None) -> MlaGeomet
     """Disparity -> height optics from the configuration's ``[optics]`` and ``[optics.mla]``, and the gap."""
     mla = config.optics.mla or MlaConfig()
     return MlaGeometry(pitch_um=mla.pitch_um, focal_length_um=mla.focal_length_um,
-                       gap_um=gap_um if gap_um is not None else _DESIGN_GAP_OVER_F * mla.focal_length_um,
+                       gap_um=gap_um if gap_um is not None else mla.gap_um,
                        pixel_um=config.optics.sensor_pixel_um, magnification=config.optics.magnification)
 
 

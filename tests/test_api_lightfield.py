@@ -2,15 +2,11 @@
 against the simulator's lenslets, versioned storage), ``snapshot`` (depth against the ground truth, the calibration
 version recorded), and the errors when a calibration or the MLA is missing.
 
-The simulator's default MLA design images the focal plane at a = 3 f, where a point is seen by ~2 x 2 elemental
-images and refocusing cannot tell planes apart (docs/lightfield.md). These tests use a = 5 f (~10 views), as the
-light-field tests do; the configuration has no key for it yet, so the server process gets it from a
-``sitecustomize`` on its PYTHONPATH, and the calibration job is told the matching gap (1.25 f).
+The head is the configuration's default MLA design (intermediate image at 5 f, about ten views per point).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 
@@ -18,14 +14,11 @@ import numpy as np
 import pytest
 import tifffile
 
-from drivers.config import load_config
-from drivers.sim import mla as sim_mla
+from drivers.config import MlaConfig, load_config
 from drivers.sim.world import world_from_config
 from test_api_support import REPO, ServerProcess, wait_for, write_config
 
-FOCAL_UM = 5600.0
-IMAGE_DISTANCE_UM = 5 * FOCAL_UM
-GAP_UM = 1.0 / (1.0 / FOCAL_UM - 1.0 / IMAGE_DISTANCE_UM)  # 7000 µm
+GAP_UM = MlaConfig().gap_um  # 7000 µm: the thin-lens gap of the default design
 STEP_UM = 60.0
 
 MLA_CONFIG = """
@@ -46,29 +39,7 @@ sensor_height = 480
 seed = 3
 """
 
-SITECUSTOMIZE = f"""
-import dataclasses, sys
-sys.path.insert(0, {str(REPO)!r})
-from drivers.sim import mla
-
-@dataclasses.dataclass(frozen=True)
-class _Optics(mla.MlaOptics):
-    image_distance_um: float = {IMAGE_DISTANCE_UM!r}
-
-mla.MlaOptics = _Optics
-"""
-
-
-@dataclasses.dataclass(frozen=True)
-class _Optics(sim_mla.MlaOptics):
-    image_distance_um: float = IMAGE_DISTANCE_UM
-
-
-def start_mla_server(tmp_path, monkeypatch, height_um: float = STEP_UM) -> ServerProcess:
-    site = tmp_path / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(SITECUSTOMIZE, encoding="utf-8")
-    monkeypatch.setenv("PYTHONPATH", str(site))
+def start_mla_server(tmp_path, height_um: float = STEP_UM) -> ServerProcess:
     config = tmp_path / "mla.toml"
     config.write_text(MLA_CONFIG.format(height_um=height_um), encoding="utf-8")
     return ServerProcess(tmp_path / "data", config).start()
@@ -76,19 +47,15 @@ def start_mla_server(tmp_path, monkeypatch, height_um: float = STEP_UM) -> Serve
 
 @pytest.fixture(scope="module")
 def mla_server(tmp_path_factory):
-    monkeypatch = pytest.MonkeyPatch()
-    server = start_mla_server(tmp_path_factory.mktemp("mla"), monkeypatch)
+    server = start_mla_server(tmp_path_factory.mktemp("mla"))
     yield server
     server.stop()
-    monkeypatch.undo()
 
 
 @pytest.fixture(scope="module")
 def world(mla_server):
     """The server's simulated world, built here from the same configuration and optics (for the ground truth)."""
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(sim_mla, "MlaOptics", _Optics)
-        return world_from_config(*_sections(load_config(mla_server.config)))
+    return world_from_config(*_sections(load_config(mla_server.config)))
 
 
 def _sections(config):
@@ -137,7 +104,7 @@ def test_snapshot_before_any_calibration_is_refused(client):
 
 
 def test_calibrate_then_snapshot_against_ground_truth(client, mla_server, world):
-    first = run_job(client, {"kind": "calibrate_mla", "frames": 4, "gap_um": GAP_UM})
+    first = run_job(client, {"kind": "calibrate_mla", "frames": 4})
     assert first["state"] == "succeeded", first
     report = json.loads(result(client, first, "report.json"))
     calibration = report["calibration"]
