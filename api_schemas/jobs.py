@@ -218,7 +218,7 @@ class CalibrateMlaSpec(CaptureSettings):
         "auto", description="Expected lenslet packing; `auto` takes what the image shows.")
     gap_um: float | None = Field(
         None, gt=0, description="MLA-to-sensor distance, µm, stored with the grid for disparity -> height; unset: "
-                                "the design value for an intermediate image at 3 focal lengths (1.5 f).")
+                                "the configuration's design value, optics.mla gap_um (from its image_distance_um).")
 
     model_config = {"json_schema_extra": {"examples": [{"kind": "calibrate_mla", "frames": 8, "light": {"A": 60}}]}}
 
