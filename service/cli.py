@@ -19,6 +19,7 @@ from pydantic import ValidationError
 from drivers.config import ConfigError, load_config, validation_summary
 from drivers.errors import DeviceError
 from drivers.instrument import Instrument
+from api_schemas.jobs import JOB_KINDS
 from service.client import ApiError
 from service.files import atomic_path, write_bytes
 
@@ -69,11 +70,19 @@ def _parser() -> argparse.ArgumentParser:
     for key_command in (create, listing, revoke):
         key_command.add_argument("--data-dir", default=os.environ.get("OMM3D_DATA_DIR", "data"))
 
-    measure = commands.add_parser("measure", help="submit a job spec to a running service, follow it, download")
-    _service_options(measure)
-    measure.add_argument("spec", help='job spec as JSON text or @FILE, e.g. \'{"kind": "zsweep", "z_um": [0, 5, 10]}\'')
-    measure.add_argument("--out", type=Path, help="download every result into this folder")
+    measure = commands.add_parser(
+        "measure", help="run a measurement on a running service: submit, show progress, download the results",
+        description="Builds the job spec from KIND and the options (--spec gives any field as JSON), submits it, "
+                    "follows its events and downloads every result into --out.")
+    measure.add_argument("kind", choices=[kind for kind in JOB_KINDS if kind != "process"], help="job kind")
+    _job_options(measure)
     measure.set_defaults(run=_measure)
+
+    process = commands.add_parser("process", help="upload a stack (multi-page TIFF or .npy) and process it")
+    process.add_argument("stack", type=Path, help="K x H x W stack")
+    process.add_argument("--px-um", type=float, help="lateral pixel size; the instrument's if unset")
+    _job_options(process)
+    process.set_defaults(run=_process)
 
     jobs = commands.add_parser("jobs", help="list the jobs of a running service")
     _service_options(jobs)
@@ -115,8 +124,63 @@ def _config_option(parser: argparse.ArgumentParser) -> None:
 
 
 def _service_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--url", default=os.environ.get("OMM3D_URL", "http://127.0.0.1:8000"))
+    parser.add_argument("--server", default=os.environ.get("OMM3D_URL", "http://127.0.0.1:8000"),
+                        help="service URL (or $OMM3D_URL)")
     parser.add_argument("--key", default=os.environ.get("OMM3D_API_KEY"), help="API key (or $OMM3D_API_KEY)")
+
+
+def _job_options(parser: argparse.ArgumentParser) -> None:
+    _service_options(parser)
+    parser.add_argument("--z", dest="z_um", metavar="Z_UM",
+                        help="stage heights in µm: START:STOP:STEP or a list 0,5,10 (negative: --z=-10:40:2)")
+    parser.add_argument("--exposure-us", type=float)
+    parser.add_argument("--gain-db", type=float)
+    parser.add_argument("--light", action="append", metavar="CH=PCT", help="e.g. A=40 (repeatable)")
+    parser.add_argument("--outputs", help="comma-separated: sff,eff")
+    parser.add_argument("--spec", help="further spec fields as a JSON object, or @FILE")
+    parser.add_argument("--out", type=Path, help="download every result into this folder")
+
+
+def _job_spec(args: argparse.Namespace, kind: str) -> dict:
+    """The job spec from the command line; the service validates it and names any bad field."""
+    spec: dict = {"kind": kind}
+    if args.spec:
+        text = Path(args.spec[1:]).read_text(encoding="utf-8") if args.spec.startswith("@") else args.spec
+        try:
+            extra = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--spec: not valid JSON: {exc}") from None
+        if not isinstance(extra, dict):
+            raise ValueError("--spec: must be a JSON object of spec fields")
+        spec.update(extra)
+    if args.z_um:
+        spec["z_um"] = _parse_z(args.z_um)
+    for name in ("exposure_us", "gain_db"):
+        if getattr(args, name) is not None:
+            spec[name] = getattr(args, name)
+    if args.light:
+        spec["light"] = dict(_parse_level(item) for item in args.light)
+    if args.outputs:
+        spec["outputs"] = [item.strip() for item in args.outputs.split(",") if item.strip()]
+    return spec
+
+
+def _parse_z(text: str) -> dict | list:
+    try:
+        if ":" in text:
+            start, stop, step = (float(part) for part in text.split(":"))
+            return {"start": start, "stop": stop, "step": step}
+        return [float(part) for part in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--z: expected START:STOP:STEP or a list like 0,5,10 (µm), got {text!r}") from None
+
+
+def _parse_level(text: str) -> tuple[str, float]:
+    channel, _, pct = text.partition("=")
+    try:
+        return channel.strip(), float(pct)
+    except ValueError:
+        raise ValueError(f"--light: expected CHANNEL=PERCENT like A=40, got {text!r}") from None
 
 
 def _client(args: argparse.Namespace):
@@ -124,7 +188,7 @@ def _client(args: argparse.Namespace):
 
     if not args.key:
         raise ValueError("--key: an API key is needed (or set OMM3D_API_KEY)")
-    return Client(args.url, args.key)
+    return Client(args.server, args.key)
 
 
 def _instrument(args: argparse.Namespace) -> Instrument:
@@ -184,17 +248,26 @@ def _keys_revoke(args: argparse.Namespace) -> int:
 
 
 def _measure(args: argparse.Namespace) -> int:
-    text = Path(args.spec[1:]).read_text(encoding="utf-8") if args.spec.startswith("@") else args.spec
-    try:
-        spec = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"spec: not valid JSON: {exc}") from None
+    return _run_job(args, _job_spec(args, args.kind))
 
+
+def _process(args: argparse.Namespace) -> int:
+    client = _client(args)
+    spec = _job_spec(args, "process")
+    if "z_um" not in spec:
+        raise ValueError("--z: the heights of the stack's slices are needed")
+    if args.px_um is not None:
+        spec["px_um"] = args.px_um
+    spec["upload"] = client.upload(args.stack).id
+    return _run_job(args, spec, client)
+
+
+def _run_job(args: argparse.Namespace, spec: dict, client=None) -> int:
     def show(event) -> None:
         print(f"\r{event.state.value:<11} {100 * event.progress.fraction:5.1f} %", end="", file=sys.stderr,
               flush=True)
 
-    job = _client(args).run(spec, args.out, on_event=show)
+    job = (client or _client(args)).run(spec, args.out, on_event=show)
     print(file=sys.stderr)
     print(f"job {job.id} {job.state.value}" + (f"; results in {args.out}" if args.out else ""))
     return 0

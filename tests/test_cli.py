@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 import tifffile
 
@@ -150,26 +151,58 @@ def test_keys_measure_and_jobs_against_a_running_service(tmp_path):
         assert any(line.startswith(key_id) and "operator" in line and "cell 4 MES" in line
                    for line in listed.splitlines())
 
-        spec = json.dumps({"kind": "zsweep", "z_um": {"start": -10, "stop": 44, "step": 2}, "outputs": ["sff"]})
         out = tmp_path / "results"
-        measured = omm3d("measure", "--url", server.url, "--key", secret, spec, "--out", str(out), timeout=180)
+        measured = omm3d("measure", "zsweep", "--server", server.url, "--key", secret, "--z=-10:44:2",
+                         "--exposure-us", "1000", "--light", "A=60", "--outputs", "sff", "--out", str(out),
+                         timeout=180)
         assert measured.returncode == 0, measured.stderr
         job_id = measured.stdout.split()[1]
         assert measured.stdout.startswith(f"job {job_id} succeeded")
+        assert "100.0 %" in measured.stderr  # the progress line reached the end
         depth = tifffile.imread(out / "depth.tiff")
         assert depth.shape == (120, 160)
         report = json.loads((out / "report.json").read_text())
         assert report["job"] == job_id
 
-        jobs = omm3d("jobs", "--url", server.url, "--key", secret)
+        jobs = omm3d("jobs", "--server", server.url, "--key", secret)
         assert jobs.stdout.startswith(job_id) and "succeeded" in jobs.stdout
 
-        bad = omm3d("measure", "--url", server.url, "--key", secret, '{"kind": "zsweep", "z_um": [0, 5]}')
+        bad = omm3d("measure", "zsweep", "--server", server.url, "--key", secret, "--z", "0,5")
         assert bad.returncode == 1 and "z_um" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+        assert omm3d("measure", "zsweep", "--server", server.url, "--key", secret, "--z", "0:9").stderr.strip() \
+            == "omm3d: --z: expected START:STOP:STEP or a list like 0,5,10 (µm), got '0:9'"
 
         revoked = omm3d("keys", "revoke", key_id, "--data-dir", str(data_dir))
         assert revoked.returncode == 0
-        refused = omm3d("jobs", "--url", server.url, "--key", secret)
+        refused = omm3d("jobs", "--server", server.url, "--key", secret)
         assert refused.returncode == 1 and f"API key {key_id} was revoked" in refused.stderr
+    finally:
+        server.stop()
+
+
+def test_process_uploads_a_stack_and_measures_it(tmp_path):
+    from test_api_support import ServerProcess, write_config
+
+    from drivers.sim import render_focus_stack, surfaces
+
+    surface = surfaces.spherical_cap((96, 128), 0.69, radius_um=200.0, height_um=24.0, texture_seed=5)
+    z_um = np.arange(-6.0, 33.0, 3.0)
+    focus = render_focus_stack(surface, z_um, seed=5)
+    stack = tmp_path / "stack.tiff"
+    tifffile.imwrite(stack, focus.stack)
+    server = ServerProcess(tmp_path / "data", write_config(tmp_path / "head.toml")).start()
+    try:
+        out = tmp_path / "results"
+        z_list = ",".join(f"{z:g}" for z in z_um)
+        done = omm3d("process", str(stack), "--server", server.url, "--key", server.key, f"--z={z_list}",
+                     "--px-um", "0.69", "--out", str(out), timeout=120)
+        assert done.returncode == 0, done.stderr
+        depth = tifffile.imread(out / "depth.tiff")
+        valid = np.isfinite(depth)
+        assert valid.mean() > 0.9
+        assert np.sqrt(np.mean((depth[valid] - focus.height_um[valid]) ** 2)) < 0.2 * 3.0
+
+        short = omm3d("process", str(stack), "--server", server.url, "--key", server.key, "--z", "0,3,6")
+        assert short.returncode == 1 and "z_um" in short.stderr
     finally:
         server.stop()
