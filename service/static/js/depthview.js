@@ -34,9 +34,11 @@ const PLOT = { left: 52, right: 12, top: 10, bottom: 34 };
 const LEVEL_COLOURS = { A: "#d9480f", B: "#1971c2" };
 
 export class DepthView {
-  constructor(root, depth, pxUm) {
+  // originUm: the lateral position of pixel (0, 0) on the part (a light-field map's object grid), µm.
+  constructor(root, depth, pxUm, originUm = [0, 0]) {
     this.depth = depth;
     this.pxUm = pxUm;
+    this.originUm = originUm;
     this.map = root.querySelector("#depth-canvas");
     this.overlay = root.querySelector("#depth-overlay");
     this.bar = root.querySelector("#colour-bar");
@@ -141,7 +143,8 @@ export class DepthView {
     const row = Math.floor(p.y);
     if (col < 0 || row < 0 || col >= this.depth.width || row >= this.depth.height) return;
     const z = this.depth.data[row * this.depth.width + col];
-    const where = `x ${col} px, y ${row} px (${fmt(col * this.pxUm, 1)}, ${fmt(row * this.pxUm, 1)} µm)`;
+    const [x0, y0] = this.originUm;
+    const where = `x ${col} px, y ${row} px (${fmt(x0 + col * this.pxUm, 1)}, ${fmt(y0 + row * this.pxUm, 1)} µm)`;
     this.readout.textContent = `${where}: ${Number.isFinite(z) ? `z ${fmt(z)} µm` : "no valid height"}`;
   }
 

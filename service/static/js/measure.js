@@ -1,5 +1,6 @@
 // New measurement: one form per job kind the API offers, built into the API's own job spec; the API's
-// validation messages are shown next to the fields they name.
+// validation messages are shown next to the fields they name. The light-field kinds are offered only on an
+// autostereoscopic head; a burst on one also refocuses, so it gets the refocusing and processing fields.
 
 import { ApiError, getJson, submitJob, upload } from "./api.js";
 import { clearFieldErrors, showFieldErrors } from "./app.js";
@@ -8,17 +9,54 @@ const $ = (id) => document.getElementById(id);
 const form = $("job-form");
 let kind = "zsweep";
 
-const field = (name) => form.elements.namedItem(name);
+let optics = null; // GET config's optics.kind; null where this key may not read the configuration
+
+// Several kinds have a field of the same name (`z_um`): the one of the kind on show is meant.
+const field = (name) => {
+  const all = [...form.querySelectorAll(`[name="${CSS.escape(name)}"]`)];
+  return all.find((el) => !el.closest("[hidden]")) || all[0];
+};
 const text = (name) => field(name).value.trim();
+
+// data-for lists the kinds an element belongs to; `kind@optics` only on that head (shown while it is unknown).
+function applies(element) {
+  return element.dataset.for.split(" ").some((token) => {
+    const [forKind, forOptics] = token.split("@");
+    return forKind === kind && (!forOptics || !optics || forOptics === optics);
+  });
+}
+
+function offered(tab) {
+  return !tab.dataset.optics || !optics || tab.dataset.optics === optics;
+}
 
 function numberIfSet(name) {
   const value = text(name);
   return value === "" ? undefined : Number(value);
 }
 
+// The configuration is the admin's to read; for other keys every kind is offered and the API says where one
+// does not apply.
+async function readOptics() {
+  try {
+    optics = (await getJson("config")).optics.kind;
+    $("optics-note").hidden = true;
+  } catch (err) {
+    if (err.status !== 403) throw err;
+    optics = null;
+    $("optics-note").textContent = "This key may not read the head's configuration, so every kind is offered; " +
+      "snapshot and MLA calibration need an autostereoscopic head.";
+    $("optics-note").hidden = false;
+  }
+  for (const tab of document.querySelectorAll(".tabs [data-kind]")) tab.hidden = !offered(tab);
+  const selected = document.querySelector(`.tabs [data-kind="${kind}"]`);
+  selectKind(offered(selected) ? kind : "zsweep");
+}
+
 export async function show() {
   clearFieldErrors(form);
   try {
+    await readOptics();
     const status = await getJson("instrument");
     const select = field("light.channel");
     const channels = Object.keys(status.light || {});
@@ -36,7 +74,7 @@ export async function show() {
 function selectKind(next) {
   kind = next;
   for (const tab of document.querySelectorAll(".tabs [data-kind]")) tab.setAttribute("aria-selected", `${tab.dataset.kind === kind}`);
-  for (const set of form.querySelectorAll("fieldset[data-for]")) set.hidden = set.dataset.for !== kind;
+  for (const part of form.querySelectorAll("[data-for]")) part.hidden = !applies(part);
   clearFieldErrors(form);
 }
 
@@ -59,16 +97,39 @@ function processing() {
   return out;
 }
 
+// The named number fields on show, those left empty omitted (the API's default applies).
+function numbers(spec, names) {
+  for (const name of names) {
+    const v = field(name).closest("[hidden]") ? undefined : numberIfSet(name);
+    if (v !== undefined) spec[name] = v;
+  }
+}
+
+function frameSpec(spec) {
+  numbers(spec, ["z_um", "frames", "interval_s", "gap_um", "max_shift_px", "n_planes"]);
+  if (kind === "calibrate_mla") spec.packing = text("packing");
+  if (kind === "burst") Object.assign(spec, { scale: Number(text("scale")), method: text("method") });
+  if (!field("range_um.0").closest("[hidden]")) {
+    const range = [numberIfSet("range_um.0"), numberIfSet("range_um.1")];
+    // Half a range goes as null, for the API to name what is missing.
+    if (range.some((v) => v !== undefined)) spec.range_um = range.map((v) => v ?? null);
+  }
+}
+
 async function buildSpec() {
-  const outputs = ["sff", "eff"].filter((o) => field(`outputs.${o}`).checked);
-  const spec = { kind, outputs, processing: processing() };
+  const spec = { kind };
+  if (["zsweep", "process", "reprocess"].includes(kind)) {
+    spec.outputs = ["sff", "eff"].filter((o) => field(`outputs.${o}`).checked);
+  }
+  if (!field("processing.window_px").closest("[hidden]")) spec.processing = processing();
+  if (["zsweep", "calibrate_mla", "snapshot", "burst"].includes(kind)) {
+    numbers(spec, ["exposure_us", "gain_db", "settle_s"]);
+    if (text("light.channel")) spec.light = { [text("light.channel")]: numberIfSet("light.pct") ?? 0 };
+  }
   if (kind === "zsweep") {
     spec.z_um = { start: numberIfSet("z_um.start"), stop: numberIfSet("z_um.stop"), step: numberIfSet("z_um.step") };
-    for (const name of ["exposure_us", "gain_db", "settle_s"]) {
-      const v = numberIfSet(name);
-      if (v !== undefined) spec[name] = v;
-    }
-    if (text("light.channel")) spec.light = { [text("light.channel")]: numberIfSet("light.pct") ?? 0 };
+  } else if (["calibrate_mla", "snapshot", "burst"].includes(kind)) {
+    frameSpec(spec);
   } else if (kind === "process") {
     const file = field("file").files[0];
     if (!file) throw new ApiError(422, "file: choose a focus stack", [{ field: "file", message: "choose a focus stack" }]);
@@ -76,7 +137,7 @@ async function buildSpec() {
     const px = numberIfSet("px_um");
     if (px !== undefined) spec.px_um = px;
     spec.upload = (await upload(file)).id;
-  } else {
+  } else if (kind === "reprocess") {
     spec.job = text("job");
   }
   return spec;

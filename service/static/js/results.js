@@ -1,23 +1,28 @@
 // A job's results: the height map (cursor readout, line profile and step height), the all-in-focus image, the
-// point cloud in 3D, the report's numbers and the downloads.
+// point cloud in 3D, a burst's enhanced image and registered offsets, an MLA calibration against the others,
+// the report's numbers and the downloads.
 
 import { getBlob, getBuffer, getJson } from "./api.js";
 import { report } from "./app.js";
 import { CloudView } from "./cloud.js";
 import { DepthView } from "./depthview.js";
 import { readFloatTiff, readPly } from "./formats.js";
+import { drawOffsets } from "./offsets.js";
 import { fmt } from "./plot.js";
 
 const $ = (id) => document.getElementById(id);
 let view = null;
 let cloud = null;
 let urls = [];
+let listeners = new AbortController(); // this page's window listeners, dropped with the result
 let generation = 0; // a show() overtaken by the next one (the operator opened another job) stops drawing
 
 export function hide() {
   for (const shown of [view, cloud]) if (shown) shown.destroy();
   view = null;
   cloud = null;
+  listeners.abort();
+  listeners = new AbortController();
   urls.forEach(URL.revokeObjectURL);
   urls = [];
 }
@@ -39,9 +44,10 @@ export async function show([jobId]) {
   const page = $("page-results");
   page.dataset.ready = "";
   $("res-job").textContent = jobId || "";
-  for (const id of ["report-table", "downloads"]) $(id).replaceChildren();
-  $("report-json").textContent = "";
-  $("aif-image").removeAttribute("src");
+  for (const id of ["report-table", "downloads", "calibration-table"]) $(id).replaceChildren();
+  for (const id of ["offsets-table", "calibrations-list"]) $(id).tBodies[0].replaceChildren();
+  for (const id of ["report-json", "enhanced-about", "offsets-summary", "calibration-current"]) $(id).textContent = "";
+  for (const id of ["aif-image", "enhanced-image"]) $(id).removeAttribute("src");
   $("step-readout").textContent = "";
   $("cursor-readout").textContent = "Point at the map to read the height; drag to draw a profile line.";
   for (const canvas of page.querySelectorAll("canvas")) canvas.getContext("2d").reset();
@@ -57,16 +63,30 @@ export async function show([jobId]) {
     downloads(jobId, listing.items);
     const names = new Set(listing.items.map((r) => r.name));
     for (const card of page.querySelectorAll("[data-result]")) {
-      card.hidden = card.dataset.result ? !names.has(card.dataset.result) : !names.size;
+      card.hidden = (card.dataset.result ? !names.has(card.dataset.result) : !names.size) ||
+        (card.dataset.kind !== undefined && card.dataset.kind !== job.kind);
     }
     const rep = names.has("report.json") ? await getJson(`jobs/${jobId}/results/report.json`) : null;
     if (!current()) return;
     if (rep) showReport(rep);
-    const pxUm = rep ? rep.px_um : (await getJson("instrument")).px_um;
+    if (rep && rep.burst) showBurst(rep.burst);
+    if (names.has("grid.json")) {
+      const listing = await getJson("calibrations/mla");
+      if (!current()) return;
+      showCalibration(jobId, listing);
+    }
+    // A light-field map lies on the refocused object grid, not on the sensor's pixels.
+    const lightfield = rep && (rep.lightfield || (rep.burst && rep.burst.lightfield));
+    const pxUm = lightfield ? lightfield.px_um : rep && rep.px_um ? rep.px_um : (await getJson("instrument")).px_um;
     if (names.has("depth.tiff")) {
       const depth = readFloatTiff(await getBuffer(`jobs/${jobId}/results/depth.tiff`));
       if (!current()) return;
-      view = new DepthView(page, depth, pxUm);
+      view = new DepthView(page, depth, pxUm, lightfield ? lightfield.origin_um : [0, 0]);
+    }
+    if (names.has("enhanced.png")) {
+      const image = await getBlob(`jobs/${jobId}/results/enhanced.png`);
+      if (!current()) return;
+      $("enhanced-image").src = objectUrl(image);
     }
     if (names.has("all_in_focus.png")) {
       const image = await getBlob(`jobs/${jobId}/results/all_in_focus.png`);
@@ -88,30 +108,94 @@ export async function show([jobId]) {
 }
 
 function showReport(rep) {
+  const lightfield = rep.lightfield || (rep.burst && rep.burst.lightfield);
   const rows = [
     ["Slices", rep.slices],
     ["Z range / µm", rep.z_range_um && rep.z_range_um.map((z) => fmt(z)).join(" … ")],
-    ["Pixel size / µm", fmt(rep.px_um, 3)],
+    ["Stage height / µm", rep.slices === undefined && Number.isFinite(rep.z_um) ? fmt(rep.z_um) : undefined],
+    ["Frames", rep.frames],
+    ["Pixel size / µm", rep.px_um === undefined ? undefined : fmt(rep.px_um, 3)],
   ];
-  if (rep.sff) {
-    rows.push(["Valid fraction", `${fmt(100 * rep.sff.valid_fraction, 1)} %`],
-      ["Height min / median / max / µm", ["min", "median", "max"].map((k) => fmt(rep.sff.depth_um[k])).join(" / ")],
-      ["Mean confidence", fmt(rep.sff.mean_confidence, 3)]);
+  if (rep.burst) {
+    rows.push(["Scale / method", `${rep.burst.scale}× ${rep.burst.method}`],
+      ["Input → enhanced / px", `${rep.burst.input_shape.join(" × ")} → ${rep.burst.enhanced_shape.join(" × ")}`]);
   }
+  if (lightfield) {
+    rows.push(["Map grid / µm per px", fmt(lightfield.px_um, 3)],
+      ["Map origin x, y / µm", lightfield.origin_um.map((v) => fmt(v, 1)).join(", ")],
+      ["Refocused planes", lightfield.planes && lightfield.planes.n]);
+  }
+  const dense = rep.sff || lightfield;
+  if (dense) {
+    rows.push(["Valid fraction", `${fmt(100 * dense.valid_fraction, 1)} %`],
+      ["Height min / median / max / µm", ["min", "median", "max"].map((k) => fmt(dense.depth_um[k])).join(" / ")],
+      ["Mean confidence", fmt(dense.mean_confidence, 3)]);
+  }
+  if (rep.mla_calibration) rows.push(["MLA calibration", rep.mla_calibration.version]);
   if (rep.eff) rows.push(["Edge points", rep.eff.edge_points]);
   if (rep.step_height) rows.push(["Step height / µm", fmt(rep.step_height.step_height_um)]);
   for (const [name, seconds] of Object.entries(rep.timings_s || {})) rows.push([`Time: ${name.replaceAll("_", " ")} / s`, fmt(seconds, 3)]);
-  $("report-table").replaceChildren(...rows.filter(([, v]) => v !== undefined && v !== null).map(([k, v]) => {
-    const tr = document.createElement("tr");
+  keyValues($("report-table"), rows.filter(([, v]) => v !== undefined && v !== null));
+  $("report-json").textContent = JSON.stringify(rep, null, 2);
+}
+
+function cells(tr, values) {
+  for (const value of values) {
+    const td = document.createElement("td");
+    td.textContent = `${value}`;
+    tr.append(td);
+  }
+  return tr;
+}
+
+// A two-column table, each row findable by its key.
+function keyValues(table, rows) {
+  table.replaceChildren(...rows.map(([k, v]) => {
+    const tr = cells(document.createElement("tr"), [k, v]);
     tr.dataset.key = k;
-    for (const text of [k, `${v}`]) {
-      const td = document.createElement("td");
-      td.textContent = text;
-      tr.append(td);
-    }
     return tr;
   }));
-  $("report-json").textContent = JSON.stringify(rep, null, 2);
+}
+
+function showBurst(burst) {
+  const { offsets_px: offsets, spread_px: spread, rms_px: rms } = burst.registration;
+  const [h, w] = burst.enhanced_shape;
+  $("enhanced-about").textContent = `(${w} × ${h} px, ${burst.scale}× ${burst.method})`;
+  $("offsets-table").tBodies[0].replaceChildren(...offsets.map((o) => {
+    const tr = cells(document.createElement("tr"), [o.frame, fmt(1000 * o.t_s, 1), fmt(o.dx_px, 3), fmt(o.dy_px, 3)]);
+    tr.dataset.frame = o.frame;
+    return tr;
+  }));
+  $("offsets-summary").textContent = `spread ${fmt(spread, 3)} px, RMS ${fmt(rms, 3)} px over ${offsets.length} frames`;
+  const plot = () => drawOffsets($("offsets-plot"), offsets);
+  plot();
+  window.addEventListener("resize", plot, { signal: listeners.signal });
+}
+
+// A calibration job's grid, from the calibration listing (the service's record, which says what is current).
+function showCalibration(jobId, listing) {
+  const mine = listing.items.find((c) => c.job === jobId);
+  const current = listing.items.find((c) => c.version === listing.current);
+  $("calibration-current").textContent = !mine ? "This job's calibration is not in the service's listing."
+    : mine.version === listing.current ? `${mine.version} is the current calibration.`
+      : `${mine.version} is superseded: the current calibration is ${current ? current.version : "none"}.`;
+  $("calibration-current").className = mine && mine.version === listing.current ? "ok" : "muted";
+  if (mine) {
+    const g = mine.grid;
+    const rows = [["Version", mine.version], ["Pitch / px", fmt(g.pitch_px, 3)], ["Rotation / °", fmt(g.rotation_deg, 4)],
+      ["Packing", g.packing], ["Lenslets (lit)", `${g.lenslets} (${g.lit})`], ["Residual RMS / px", fmt(g.residual_rms_px, 4)],
+      ["Gap / µm", fmt(mine.geometry.gap_um, 1)], ["White frames", mine.white_frames]];
+    keyValues($("calibration-table"), rows);
+  }
+  $("calibrations-list").tBodies[0].replaceChildren(...listing.items.map((c) => {
+    const tr = cells(document.createElement("tr"), [c.version, c.job, new Date(c.created_at).toLocaleString(),
+      fmt(c.grid.pitch_px, 3), c.grid.lenslets, fmt(c.grid.residual_rms_px, 4),
+      c.version === listing.current ? "current" : ""]);
+    tr.dataset.version = c.version;
+    for (const i of [4, 5]) tr.cells[i].className = "wide";
+    if (c.job === jobId) tr.classList.add("this-one");
+    return tr;
+  }));
 }
 
 // Downloads need the key in a header, so each link fetches its file and hands the browser a local copy.
