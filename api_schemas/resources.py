@@ -73,6 +73,8 @@ class InstrumentStatus(Model):
     health: dict[str, DeviceHealth] = Field(description="Per device: ok, or the error it gave.")
     px_um: float = Field(description="Lateral (object-side) pixel size, µm.")
     simulated: bool = Field(description="True when the simulated instrument runs.")
+    optics_kind: Literal["microscope", "autostereoscopic"] = Field(
+        description="The head's optics: which job kinds apply (snapshot and calibrate_mla need autostereoscopic).")
 
 
 class KeyCreate(Model):

@@ -179,16 +179,11 @@ def test_light_field_kinds_refused_then_calibrate_and_snapshot_from_their_forms(
     shot(driver, "results-snapshot-1366x768")
 
 
-def test_an_operator_is_offered_every_kind_and_told_where_one_does_not_apply(browser, burst_server):
-    # GET /config is the admin's: the page cannot tell the optics, says so, and lets the API refuse.
+def test_an_operator_is_offered_the_kinds_of_this_head(browser, burst_server):
+    # The optics come from the instrument status, which every key may read, so an operator's tabs are filtered too.
     with burst_server.http() as http:
         key = http.post("/api/v1/keys", json={"role": "operator", "label": "frames operator"}).json()["key"]
+        assert http.get("/api/v1/instrument", headers={"X-API-Key": key}).json()["optics_kind"] == "microscope"
     sign_in(browser, burst_server, key)
     go(browser, burst_server, "#/new", "new")
-    until(browser, lambda d: el(d, "#optics-note").is_displayed(), what="the note on the optics")
-    assert tabs_shown(browser) == ["zsweep", "process", "reprocess", "snapshot", "burst", "calibrate_mla"]
-    start_from_form(browser, burst_server, "snapshot", {})
-    kind_message = '#job-form .field-error[data-field="kind"]'
-    until(browser, lambda d: el(d, kind_message).text or el(d, "#job-error").text, what="the refusal")
-    assert el(browser, kind_message).text == ("snapshot needs the autostereoscopic camera; this instrument's optics "
-                                              "are 'microscope'")
+    until(browser, lambda d: tabs_shown(d) == ["zsweep", "process", "reprocess", "burst"], what="the head's tabs")

@@ -24,7 +24,8 @@ _DIRECT = error_responses(401, 403, 409, 422, 503)
 
 def status_of(instrument: Instrument) -> InstrumentStatus:
     return InstrumentStatus(**instrument.status().as_dict(), px_um=instrument.config.optics.px_um,
-                            simulated=instrument.simulator is not None)
+                            simulated=instrument.simulator is not None,
+                            optics_kind=instrument.config.optics.kind)
 
 
 @contextmanager

@@ -9,7 +9,7 @@ const $ = (id) => document.getElementById(id);
 const form = $("job-form");
 let kind = "zsweep";
 
-let optics = null; // GET config's optics.kind; null where this key may not read the configuration
+let optics = null; // GET instrument's optics_kind
 
 // Several kinds have a field of the same name (`z_um`): the one of the kind on show is meant.
 const field = (name) => {
@@ -35,19 +35,9 @@ function numberIfSet(name) {
   return value === "" ? undefined : Number(value);
 }
 
-// The configuration is the admin's to read; for other keys every kind is offered and the API says where one
-// does not apply.
+// The head's optics decide which kinds apply; the instrument status tells every key.
 async function readOptics() {
-  try {
-    optics = (await getJson("config")).optics.kind;
-    $("optics-note").hidden = true;
-  } catch (err) {
-    if (err.status !== 403) throw err;
-    optics = null;
-    $("optics-note").textContent = "This key may not read the head's configuration, so every kind is offered; " +
-      "snapshot and MLA calibration need an autostereoscopic head.";
-    $("optics-note").hidden = false;
-  }
+  optics = (await getJson("instrument")).optics_kind;
   for (const tab of document.querySelectorAll(".tabs [data-kind]")) tab.hidden = !offered(tab);
   const selected = document.querySelector(`.tabs [data-kind="${kind}"]`);
   selectKind(offered(selected) ? kind : "zsweep");
