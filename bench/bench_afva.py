@@ -45,6 +45,9 @@ PX_UM = 0.69
 DZ_UM = 3.0
 
 
+SCENES = ("truncated_pyramids", "step", "v_grooves", "spherical_cap")
+
+
 def scene(name: str, shape: tuple[int, int]):
     """The accuracy scenes of docs/processing.md at half the relief and pitch, to fit small volumes."""
     if name == "truncated_pyramids":
@@ -54,7 +57,7 @@ def scene(name: str, shape: tuple[int, int]):
     if name == "v_grooves":
         return surfaces.v_grooves(shape, PX_UM, depth_um=15.0, pitch_um=30.0, land_frac=0.5)
     if name == "spherical_cap":
-        return surfaces.spherical_cap(shape, PX_UM, radius_um=40.0, height_um=10.0)
+        return surfaces.spherical_cap(shape, PX_UM, radius_um=25.0, height_um=15.0)
     raise KeyError(name)
 
 
@@ -94,8 +97,11 @@ def common_rmse(depth: np.ndarray, truth: np.ndarray, mask: np.ndarray, step: fl
 
 
 def part_accuracy(args) -> dict:
-    rows = []
-    for name in ("truncated_pyramids", "step", "v_grooves", "spherical_cap"):
+    # Scenes run separately (--scenes) replace their rows in the stored table.
+    stored = RESULTS / "accuracy.json"
+    rows = [r for r in json.loads(stored.read_text())["rows"] if r["scene"] not in args.scenes] \
+        if stored.exists() else []
+    for name in args.scenes:
         fs = sweep(name, (args.size, args.size))
         box = shape_from_focus(fs.stack, fs.z_um)
         afva = shape_from_focus(fs.stack, fs.z_um, aggregation="afva", afva_epochs=args.epochs, afva_device="cpu")
@@ -157,14 +163,15 @@ def part_lightfield(args) -> dict:
 def part_repeat(args) -> dict:
     depths: dict[str, list[np.ndarray]] = {"box": [], "afva": []}
     for run in range(args.runs):
-        fs = sweep("spherical_cap", (args.size, args.size), seed=100 + run)
+        fs = sweep(args.scene, (args.size, args.size), seed=100 + run)
         depths["box"].append(shape_from_focus(fs.stack, fs.z_um).depth_um)
         # A fresh model every run, with its own initial weights (seed 001: "retrained ... without pre-trained
         # weights").
         depths["afva"].append(shape_from_focus(fs.stack, fs.z_um, aggregation="afva", afva_epochs=args.epochs,
                                                afva_seed=run, afva_device="cpu").depth_um)
         print("run", run, flush=True)
-    out = dict(runs=args.runs, epochs=args.epochs, shape=[int(fs.stack.shape[0]), args.size, args.size])
+    out = dict(runs=args.runs, epochs=args.epochs, scene=args.scene,
+               shape=[int(fs.stack.shape[0]), args.size, args.size])
     for key, maps in depths.items():
         d = np.stack(maps)
         always = np.isfinite(d).all(axis=0)
@@ -231,7 +238,7 @@ def _section() -> str:
                   f"| AFVA | {a['rmse']:.3f} | {a['coverage']:.3f} | {a['bumpiness']:.2f} |"]
     if "repeat" in parts:
         rp = parts["repeat"]
-        lines += ["", f"Repeatability (seed 001 Fig. 8): spherical cap {'x'.join(map(str, rp['shape']))}, "
+        lines += ["", f"Repeatability (seed 001 Fig. 8): {rp['scene']} {'x'.join(map(str, rp['shape']))}, "
                   f"{rp['runs']} runs with fresh noise, AFVA retrained from scratch each run ({rp['epochs']} "
                   "epochs, new initial weights): mean per-pixel standard deviation over the points valid in all "
                   "runs.", "", "| aggregation | mean std (µm) | valid in all runs |", "| --- | ---: | ---: |"]
@@ -264,6 +271,8 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=100)
     parser.add_argument("--size", type=int, default=40, help="lateral size of the simulated scenes, px")
     parser.add_argument("--runs", type=int, default=10)
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES, help="accuracy scenes")
+    parser.add_argument("--scene", default="truncated_pyramids", choices=SCENES, help="repeatability scene")
     parser.add_argument("--lf-shape", type=int, default=300, help="light-field frame side, px")
     parser.add_argument("--lf-planes", type=int, default=16)
     parser.add_argument("--timed-epochs", type=int, default=2)
