@@ -7,6 +7,7 @@ Run: ``.venv/bin/python bench/bench_superres.py``; writes the "Super-resolution"
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import sys
@@ -90,13 +91,15 @@ def quality_rows(scale: int, psf_sigma_px: float, have_net: bool) -> tuple[list[
     return rows, mean
 
 
-def timed(fn, repeat: int) -> float:
-    times = []
+def timed(fn, repeat: int) -> tuple[float, float]:
+    """Median wall and process-CPU seconds: on a shared machine the CPU time is the steadier figure."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def speed_rows(have_net: bool, repeat: int) -> list[str]:
@@ -104,19 +107,20 @@ def speed_rows(have_net: bool, repeat: int) -> list[str]:
     hr = cv2.resize(hr, (2048 + 64, 2048 + 64), interpolation=cv2.INTER_CUBIC)
     frames, _ = make_burst(hr, vibration_shifts(7), 4, 0.3, np.random.default_rng(7))
     frames = frames[:, :512, :512]
-    base = timed(lambda: super_resolve(frames, 4, method="bicubic"), max(repeat, 5))
-    rows = [f"| bicubic (frame 0, cv2) | {base:.4f} | 1 |"]
     est = register(frames)
-    t_reg = timed(lambda: register(frames), repeat)
-    rows.append(f"| registration only | {t_reg:.3f} | {t_reg / base:.0f} |")
-    t_cl = timed(lambda: super_resolve(frames, 4, method="classical"), repeat)
-    rows.append(f"| classical (registration + MAP, 20 L-BFGS iterations) | {t_cl:.2f} | {t_cl / base:.0f} |")
-    t_cl1 = timed(lambda: map_super_resolve(frames, est, 4, n_iter=10), repeat)
-    rows.append(f"| classical, 10 iterations | {t_cl1:.2f} | {t_cl1 / base:.0f} |")
+    cases = [("bicubic (frame 0, cv2)", lambda: super_resolve(frames, 4, method="bicubic"), max(repeat, 5)),
+             ("registration only", lambda: register(frames), repeat),
+             ("classical (registration + MAP, 20 L-BFGS iterations)",
+              lambda: super_resolve(frames, 4, method="classical"), repeat),
+             ("classical, 5 iterations", lambda: map_super_resolve(frames, est, 4, n_iter=5), repeat)]
     if have_net:
         network_super_resolve(frames[:, :64, :64], 4)  # load weights, warm up
-        t_net = timed(lambda: network_super_resolve(frames, 4), 1)
-        rows.append(f"| network (seed 000 layout, CPU) | {t_net:.2f} | {t_net / base:.0f} |")
+        cases.append(("network (seed 000 layout, CPU)", lambda: network_super_resolve(frames, 4), 1))
+    rows, base = [], None
+    for label, fn, n in cases:
+        wall, cpu = timed(fn, n)
+        base = base or wall
+        rows.append(f"| {label} | {wall:.3g} | {cpu:.3g} | {wall / base:.0f} |")
     return rows
 
 
@@ -219,6 +223,8 @@ def main() -> None:
                 *rows,
                 "",
             ]
+    speed = speed_rows(have_net, args.repeat)
+    load = os.getloadavg()[0]
     lines += [
         "Held-out bursts: scikit-image's `camera`, `moon`, `brick` and the simulator's procedural texture "
         "(seed 1000), none used in training; 512x512 ground truth at the output sampling, 4 frames through "
@@ -239,9 +245,12 @@ def main() -> None:
         "",
         "### Speed: 4 frames of 512x512 -> x4 (2048x2048)",
         "",
-        "| method | seconds (median) | ratio to bicubic |",
-        "| --- | --- | --- |",
-        *speed_rows(have_net, args.repeat),
+        f"Load average (1 min) when it finished: {load:.1f} on {os.cpu_count()} cores (other jobs share the "
+        "machine; wall times scale with it, CPU times much less).",
+        "",
+        "| method | wall s (median) | CPU s | wall ratio to bicubic |",
+        "| --- | --- | --- | --- |",
+        *speed,
         "",
     ]
     text = "\n".join(lines)

@@ -20,15 +20,7 @@ from processing.superres.network import WEIGHTS_PATH, MultiFrameSR, ResBlock, lo
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from superres_data import load_gray  # noqa: E402
-from test_superres import aliased_burst, psnr  # noqa: E402
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+from test_superres import aliased_burst, one_torch_thread, psnr  # noqa: E402, F401  (autouse fixture)
 
 
 def test_layout_follows_seed_000():
@@ -99,11 +91,19 @@ def test_trained_network_x2_beats_bicubic_on_held_out_bursts(name):
 
 
 @needs_weights
-def test_trained_network_x4_through_bilinear_front():
+def test_trained_network_at_x4_cascades_and_beats_bicubic_where_the_seeds_front_does_not():
     frames, gt, _ = aliased_burst(load_gray("camera")[:256, :256], 4)
+    bicubic = psnr(gt, super_resolve(frames, 4, method="bicubic"), 4)
     out = network_super_resolve(frames, 4)
     assert out.shape == (4 * frames.shape[1], 4 * frames.shape[2]) and out.dtype == np.float32
-    assert psnr(gt, out, 4) > psnr(gt, super_resolve(frames, 4, method="bicubic"), 4)
+    assert psnr(gt, out, 4) > bicubic + 1.0
+    # Measured, not hidden: the x2 weights through the seed's bilinear front at x4 fall below bicubic.
+    assert psnr(gt, network_super_resolve(frames, 4, front="bilinear"), 4) < bicubic
+
+
+def test_unknown_front_is_refused():
+    with pytest.raises(ValueError, match=r"front must be one of \('cascade', 'bilinear'\), got 'nearest'"):
+        network_super_resolve(np.zeros((2, 32, 32), np.float32), 4, front="nearest")
 
 
 @needs_weights

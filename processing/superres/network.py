@@ -6,7 +6,12 @@ auxiliary frame down-sampled to 64x64 (convolutions, ReLU, max-pooling, fully co
 the translation (theta_x, theta_y) of each auxiliary frame (eq. 1); the auxiliary frames are translated by it,
 up-sampled and passed through the auxiliary branch (same structure, weights shared between auxiliary frames); the
 two feature stacks are merged and post-processed by two residual blocks into the output. 3x3 kernels everywhere,
-LeakyReLU except in the registration network. Trained at x2; any scale is applied through the bilinear front.
+LeakyReLU except in the registration network. Trained at x2.
+
+Beyond the trained scale the seed applies the network through its bilinear front at the target scale. Measured
+here (docs/superres.md) that loses to bicubic at x4: the residual blocks learned x2 detail, and at x4 the same
+kernels see half the structure. So the default for larger scales runs the network at x2 and resamples its output
+bicubically (``front="cascade"``); ``front="bilinear"`` is the seed's way, kept to measure it.
 
 Choices the seed leaves open, made here: the auxiliary features are averaged over the auxiliary frames (so the
 network takes any number of frames >= 2; seed 000 uses 4); the output adds the up-sampled base frame (a global
@@ -18,6 +23,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -77,11 +83,13 @@ class MultiFrameSR(nn.Module):
         Feature channels of the branches and the post-processing.
     n_blocks : int
         Residual blocks per branch and in the post-processing (seed 000: 2).
+    trained_scale : int
+        The scale the weights were trained at (recorded in the checkpoint).
     """
 
-    def __init__(self, channels: int = 24, n_blocks: int = 2) -> None:
+    def __init__(self, channels: int = 24, n_blocks: int = 2, trained_scale: int = 2) -> None:
         super().__init__()
-        self.channels, self.n_blocks = channels, n_blocks
+        self.channels, self.n_blocks, self.trained_scale = channels, n_blocks, trained_scale
         self.registration = RegistrationNet()
         self.single = _branch(1, channels, n_blocks)
         self.auxiliary = _branch(1, channels, n_blocks)
@@ -124,7 +132,8 @@ def load_model(path: str | Path = WEIGHTS_PATH, device: str | torch.device = "cp
     if not path.is_file():
         raise FileNotFoundError(f"no network weights at {path}; train them with bench/train_superres.py")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    model = MultiFrameSR(channels=int(ckpt["channels"]), n_blocks=int(ckpt["n_blocks"]))
+    model = MultiFrameSR(channels=int(ckpt["channels"]), n_blocks=int(ckpt["n_blocks"]),
+                         trained_scale=int(ckpt["scale"]))
     model.load_state_dict(ckpt["state_dict"])
     return model.to(device).eval()
 
@@ -132,7 +141,10 @@ def load_model(path: str | Path = WEIGHTS_PATH, device: str | torch.device = "cp
 _CACHE: dict[tuple[str, str], MultiFrameSR] = {}
 
 
-def network_super_resolve(frames, scale: int, *, weights: str | Path = WEIGHTS_PATH,
+FRONTS = ("cascade", "bilinear")
+
+
+def network_super_resolve(frames, scale: int, *, weights: str | Path = WEIGHTS_PATH, front: str = "cascade",
                           device: str | torch.device | None = None) -> np.ndarray:
     """Super-resolve a burst with seed 000's network.
 
@@ -141,9 +153,12 @@ def network_super_resolve(frames, scale: int, *, weights: str | Path = WEIGHTS_P
     frames : (K, H, W) array_like or sequence of 2-D arrays
         The burst, K >= 2; frame 0 is the base frame whose geometry the output keeps.
     scale : int
-        Output pixels per input pixel (trained at 2; larger factors go through the bilinear front).
+        Output pixels per input pixel (the network is trained at 2).
     weights : str or Path
         Checkpoint; default the committed ``weights/mfsr_x2.pt``.
+    front : {"cascade", "bilinear"}
+        For scales above the trained one: ``"cascade"`` runs the network at the trained scale and resamples its
+        output bicubically to ``scale``; ``"bilinear"`` feeds the bilinear front at ``scale`` directly (seed 000).
     device : str or torch.device, optional
         Default CUDA when available, else CPU.
 
@@ -159,6 +174,8 @@ def network_super_resolve(frames, scale: int, *, weights: str | Path = WEIGHTS_P
     """
     stack = check_burst(frames)
     scale = check_scale(scale)
+    if front not in FRONTS:
+        raise ValueError(f"front must be one of {FRONTS}, got {front!r}")
     dev = resolve_device(device)
     key = (str(Path(weights).resolve()), str(dev))
     if key not in _CACHE:
@@ -167,6 +184,11 @@ def network_super_resolve(frames, scale: int, *, weights: str | Path = WEIGHTS_P
     lo, hi = np.percentile(stack[0], [0.5, 99.5])
     span = float(hi - lo) if hi > lo else 1.0
     x = torch.from_numpy((stack - np.float32(lo)) / np.float32(span)).to(dev)[None]
+    net_scale = model.trained_scale if front == "cascade" and scale > model.trained_scale else scale
     with torch.inference_mode():
-        out, _ = model(x, scale)
-    return (out[0, 0].float().cpu().numpy() * span + lo).astype(np.float32)
+        out, _ = model(x, net_scale)
+    image = out[0, 0].float().cpu().numpy() * span + lo
+    if net_scale != scale:
+        h, w = stack.shape[1:]
+        image = cv2.resize(image, (w * scale, h * scale), interpolation=cv2.INTER_CUBIC)
+    return image.astype(np.float32)
