@@ -119,6 +119,14 @@ class ProcessingOptions(Model):
                                                                   "a quantile of the gradient magnitude (0.8).")
     eff_lower: float | None = Field(None, gt=0, lt=1, description="Edge from focus: lower hysteresis threshold, "
                                                                   "a quantile of the gradient magnitude (0.4).")
+    aggregation: Literal["box", "afva"] | None = Field(
+        None, description="How the focus volume is aggregated: `box` (the window above) or `afva`, seed 001's "
+                          "adaptive aggregation, a small CNN trained on this stack alone (minutes on a CPU; the "
+                          "job's progress reports `eta_s`; docs/afva.md says when it pays).")
+    afva_epochs: int | None = Field(None, ge=1, le=1000, description="AFVA training epochs (100); the time "
+                                                                      "budget scales with it.")
+    afva_seed: int | None = Field(None, ge=0, description="AFVA's initial weights and crops (0): the same seed "
+                                                          "and stack give the same result on the same device.")
     step_height: StepHeight | None = Field(None, description="Also report a step height between two regions.")
 
     @field_validator("window_px")
@@ -311,6 +319,8 @@ class Progress(Model):
     done: int = Field(0, ge=0, description="Slices acquired (or processed) so far.")
     total: int = Field(0, ge=0, description="Slices in the job.")
     fraction: float = Field(0.0, ge=0, le=1, description="Overall progress, 0..1.")
+    eta_s: float | None = Field(None, ge=0, description="Estimated seconds until the current phase ends, when "
+                                                        "the job can tell (AFVA training); null otherwise.")
 
 
 class Job(Model):

@@ -264,7 +264,8 @@ def _process(args: argparse.Namespace) -> int:
 
 def _run_job(args: argparse.Namespace, spec: dict, client=None) -> int:
     def show(event) -> None:
-        print(f"\r{event.state.value:<11} {100 * event.progress.fraction:5.1f} %", end="", file=sys.stderr,
+        eta = "" if event.progress.eta_s is None else f", about {event.progress.eta_s:.0f} s left"
+        print(f"\r{event.state.value:<11} {100 * event.progress.fraction:5.1f} %{eta:<24}", end="", file=sys.stderr,
               flush=True)
 
     job = (client or _client(args)).run(spec, args.out, on_event=show)

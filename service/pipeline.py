@@ -28,7 +28,8 @@ from service.versions import versions
 
 # API option name -> processing option name; unset API options are not passed, so processing's defaults apply.
 _SFF_OPTIONS = {"focus_measure": "measure", "window_px": "window", "interpolation": "interpolation",
-                "refine": "refine", "min_confidence": "min_confidence"}
+                "refine": "refine", "min_confidence": "min_confidence", "aggregation": "aggregation",
+                "afva_epochs": "afva_epochs", "afva_seed": "afva_seed"}
 _EFF_OPTIONS = {"eff_upper": "upper", "eff_lower": "lower"}
 _MEDIA_TYPES = {".tiff": "image/tiff", ".png": "image/png", ".ply": "application/x-ply", ".json": "application/json"}
 
@@ -106,15 +107,20 @@ class Pipeline:
         self._accumulator.add(image, z_um)
         self._processing_s += time.perf_counter() - started
 
-    def finish(self, job_id: str, warn: Callable[[str], None]) -> list[ResultRecord]:
-        """Finish processing and write the result files; returns them for the results listing."""
+    def finish(self, job_id: str, warn: Callable[[str], None],
+               progress: Callable[[float, float], None] | None = None) -> list[ResultRecord]:
+        """Finish processing and write the result files; returns them for the results listing.
+
+        ``progress(fraction, eta_s)`` is called while AFVA trains (:meth:`processing.sff.FocusAccumulator.result`);
+        an exception it raises (a cancellation) ends the processing before any result file is written.
+        """
         started = time.perf_counter()
         z = self._accumulator.z_um
         summary: dict = {"slices": int(z.size), "z_range_um": [float(z.min()), float(z.max())], "px_um": self.px_um,
                          "calibration": None if self.calibration is None else self.calibration.model_dump()}
         written: list[tuple[str, str]] = []
         if "sff" in self.outputs:
-            dense = self._accumulator.result()
+            dense = self._accumulator.result(progress)
             summary["sff"] = _dense_summary(dense)
             written += self._write_dense(dense)
             if not dense.valid.any():
@@ -203,6 +209,7 @@ def _dense_summary(dense: FocusResult) -> dict:
         **depth_summary(dense.depth_um, dense.confidence),
         "outliers_removed": int(dense.outliers.sum()),
         "options": {k: v for k, v in dense.options.items()},
+        "aggregation": dense.aggregation or {"method": "box"},
     }
 
 

@@ -60,8 +60,8 @@ class JobContext:
     def cancelled(self) -> bool:
         return self.cancel_requested.is_set() or self._queue.stopping
 
-    def progress(self, phase: str, done: int, total: int, fraction: float) -> None:
-        self._queue.store.set_progress(self.id, phase, done, total, min(1.0, fraction))
+    def progress(self, phase: str, done: int, total: int, fraction: float, eta_s: float | None = None) -> None:
+        self._queue.store.set_progress(self.id, phase, done, total, min(1.0, fraction), eta_s)
         self._queue.publish(self.id, "progress")
 
     def warn(self, message: str) -> None:
@@ -137,7 +137,7 @@ class JobQueue:
         job = self.store.job(job_id)
         self.bus.publish(job_id, {
             "type": kind, "job": job_id, "state": job.state, "message": message,
-            "progress": {"phase": job.phase, "done": job.done, "total": job.total, "fraction": job.fraction},
+            "progress": job.progress,
         })
 
     # -- workers ---------------------------------------------------------------------------------------------
@@ -317,8 +317,22 @@ class JobQueue:
             context.finish("failed", f"processing failed: {exc}")
 
     def _write_results(self, context: JobContext, pipeline: Pipeline) -> None:
-        context.progress("writing", context.job.total, context.job.total, _ACQUISITION_SHARE)
-        for result in pipeline.finish(context.id, context.warn):
+        total = context.job.total
+
+        def processing(fraction: float, eta_s: float) -> None:
+            # Called between AFVA epochs, the one finishing step long enough to be worth cancelling.
+            if context.cancelled():
+                raise JobCancelled("cancelled while processing")
+            context.progress("processing", total, total, _ACQUISITION_SHARE + (1 - _ACQUISITION_SHARE) * fraction,
+                             eta_s)
+
+        context.progress("processing", total, total, _ACQUISITION_SHARE)
+        try:
+            results = pipeline.finish(context.id, context.warn, processing)
+        except JobCancelled as exc:
+            context.finish("cancelled", f"{exc}; raw data is kept")
+            return
+        for result in results:
             self.store.add_result(result)
         context.finish("succeeded")
 

@@ -32,6 +32,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     done INTEGER NOT NULL DEFAULT 0,
     total INTEGER NOT NULL DEFAULT 0,
     fraction REAL NOT NULL DEFAULT 0,
+    eta_s REAL,
     error TEXT,
     warnings TEXT NOT NULL DEFAULT '[]'
 );
@@ -89,8 +90,15 @@ class JobRecord:
     done: int = 0
     total: int = 0
     fraction: float = 0.0
+    eta_s: float | None = None
     error: str | None = None
     warnings: list[str] = field(default_factory=list)
+
+    @property
+    def progress(self) -> dict:
+        """The API's :class:`api_schemas.Progress` fields."""
+        return {"phase": self.phase, "done": self.done, "total": self.total, "fraction": self.fraction,
+                "eta_s": self.eta_s}
 
 
 @dataclass
@@ -159,6 +167,13 @@ class Store:
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(SCHEMA)
+        self._migrate()
+
+    def _migrate(self) -> None:
+        """Bring a database written by an earlier version up to :data:`SCHEMA`; its jobs stay as they were."""
+        columns = {row["name"] for row in self._db.execute("PRAGMA table_info(jobs)")}
+        if "eta_s" not in columns:
+            self._db.execute("ALTER TABLE jobs ADD COLUMN eta_s REAL")
 
     def close(self) -> None:
         with self._lock:
@@ -230,10 +245,11 @@ class Store:
             db.execute("UPDATE jobs SET state='running', started_at=? WHERE id=?", (time.time(), row["id"]))
             return self._job(db, row["id"])
 
-    def set_progress(self, job_id: str, phase: str, done: int, total: int, fraction: float) -> None:
+    def set_progress(self, job_id: str, phase: str, done: int, total: int, fraction: float,
+                     eta_s: float | None = None) -> None:
         with self._lock:
-            self._db.execute("UPDATE jobs SET phase=?, done=?, total=?, fraction=? WHERE id=?",
-                             (phase, done, total, fraction, job_id))
+            self._db.execute("UPDATE jobs SET phase=?, done=?, total=?, fraction=?, eta_s=? WHERE id=?",
+                             (phase, done, total, fraction, eta_s, job_id))
 
     def add_warning(self, job_id: str, message: str) -> None:
         with self._transaction() as db:

@@ -129,6 +129,10 @@ BAD_REQUESTS = [
         "measure": {"x": 150, "y": 0, "width": 20, "height": 10}}}},
      "processing.step_height.measure: region {'x': 150, 'y': 0, 'width': 20, 'height': 10} extends beyond the "
      "160x120 image"),
+    ({"kind": "zsweep", "z_um": [0, 1, 2], "processing": {"aggregation": "mean"}},
+     "processing.aggregation: Input should be 'box' or 'afva'"),
+    ({"kind": "zsweep", "z_um": [0, 1, 2], "processing": {"afva_epochs": 0}},
+     "processing.afva_epochs: Input should be greater than or equal to 1"),
     ({"kind": "zsweep", "z_um": [0, 1, 2], "exposure": 5}, "exposure: Extra inputs are not permitted"),
     ({"kind": "process", "upload": "u_000000000000", "z_um": [0, 1, 2]}, "upload: no upload 'u_000000000000'"),
     ({"kind": "reprocess", "job": "j_000000000000"}, "job: no Z-sweep job 'j_000000000000'"),
@@ -325,6 +329,46 @@ def test_upload_validation(client, server, tmp_path):
     assert info.value.detail == "z_um: 4 heights given for an upload of 3 slices"
     # Refused uploads leave nothing behind.
     assert [p.name for p in (server.data_dir / "uploads").iterdir() if not any(p.glob("stack.*"))] == []
+
+
+def _small_cap_upload(client, tmp_path) -> tuple[str, list[float]]:
+    stack = _cap_stack()
+    path = tmp_path / "small.npy"
+    np.save(path, stack.stack[::2, 16:64, 24:72])
+    return client.upload(path).id, stack.z_um[::2].tolist()
+
+
+def test_afva_aggregation_reports_its_run_and_time_estimate(client, tmp_path):
+    upload, z_um = _small_cap_upload(client, tmp_path)
+    events = []
+    job = client.submit({"kind": "process", "upload": upload, "z_um": z_um, "outputs": ["sff"],
+                         "processing": {"aggregation": "afva", "afva_epochs": 3, "afva_seed": 7}})
+    done = client.wait(job.id, on_event=events.append)
+    assert done.state == "succeeded", done.error
+    training = [e.progress for e in events if e.progress.phase == "processing" and e.progress.eta_s is not None]
+    assert training, "no progress event carried a time estimate"
+    assert all(0.9 <= p.fraction <= 1.0 for p in training)
+    assert [p.fraction for p in training] == sorted(p.fraction for p in training)
+    assert done.progress.fraction == 1.0
+    client.download(job.id, "report.json", tmp_path / "report.json")
+    report = json.loads((tmp_path / "report.json").read_text())
+    run = report["sff"]["aggregation"]
+    assert run["method"] == "afva" and run["device"] == "cpu" and run["tiles"] == 1
+    assert run["epochs"] == 3 and run["seed"] == 7 and run["train_s"] > 0
+    assert report["sff"]["options"]["aggregation"] == "afva"
+
+
+def test_cancel_during_afva_training_writes_no_results(client, tmp_path):
+    upload, z_um = _small_cap_upload(client, tmp_path)
+    job = client.submit({"kind": "process", "upload": upload, "z_um": z_um,
+                         "processing": {"aggregation": "afva", "afva_epochs": 1000}})
+    training = wait_for(lambda: (j := client.job(job.id)).progress.eta_s is not None and j, 60, "AFVA to train")
+    assert training.progress.eta_s > 0
+    client.cancel(job.id)
+    stopped = wait_for(lambda: (j := client.job(job.id)).state != "running" and j, 30, "the cancel")
+    assert stopped.state == "cancelled"
+    assert stopped.error == "cancelled while processing; raw data is kept"
+    assert client.results(job.id).items == []
 
 
 def test_processing_failure_fails_the_job_with_the_reason(client, tmp_path):

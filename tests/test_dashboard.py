@@ -373,11 +373,15 @@ def test_process_an_upload_and_reprocess_a_job_from_their_forms(browser, server,
     until(browser, lambda d: el(d, window_message).text, what="the window's refusal")
     assert el(browser, window_message).text == "must be odd, got 4"
     set_field(browser, '#job-form [name="processing.window_px"]', 7)
+    choose(browser, '#job-form [name="processing.aggregation"]', "afva")
+    set_field(browser, '#job-form [name="processing.afva_epochs"]', 1)
     el(browser, "#job-form button[type=submit]").click()
     until(browser, lambda d: "#/queue/j_" in d.current_url, 30, "the queue page")
     job = wait_for(lambda: (j := api.get(f"/api/v1/jobs/{browser.current_url.split('#/queue/')[-1]}").json())
-                   ["state"] == "succeeded" and j, 60, "the reprocess job")
-    assert job["spec"]["job"] == measured["id"] and job["spec"]["processing"]["window_px"] == 7
+                   ["state"] == "succeeded" and j, 120, "the reprocess job")
+    assert job["spec"]["job"] == measured["id"]
+    assert {k: job["spec"]["processing"][k] for k in ("window_px", "aggregation", "afva_epochs")} == \
+        {"window_px": 7, "aggregation": "afva", "afva_epochs": 1}
 
 
 def test_instrument_panel_homes_moves_jogs_and_sets_light_and_camera(browser, server, keys, api):

@@ -24,6 +24,26 @@ def test_database_is_in_wal_mode(store, tmp_path):
     assert mode == "wal"
 
 
+def test_a_database_of_the_first_schema_is_migrated_and_keeps_its_jobs(tmp_path):
+    # The jobs table as the first release wrote it: no eta_s column.
+    db = sqlite3.connect(tmp_path / "omm3d.sqlite")
+    db.executescript("""CREATE TABLE jobs (seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT UNIQUE NOT NULL,
+        kind TEXT NOT NULL, state TEXT NOT NULL, spec TEXT NOT NULL, created_at REAL NOT NULL, started_at REAL,
+        finished_at REAL, phase TEXT NOT NULL DEFAULT 'queued', done INTEGER NOT NULL DEFAULT 0,
+        total INTEGER NOT NULL DEFAULT 0, fraction REAL NOT NULL DEFAULT 0, error TEXT,
+        warnings TEXT NOT NULL DEFAULT '[]');
+        INSERT INTO jobs (id, kind, state, spec, created_at, phase, done, total, fraction)
+        VALUES ('j_0123456789ab', 'zsweep', 'succeeded', '{"kind": "zsweep"}', 1.0, 'done', 3, 3, 1.0);""")
+    db.close()
+    store = Store(tmp_path)
+    old = store.job("j_0123456789ab")
+    assert old.state == "succeeded" and old.progress == {"phase": "done", "done": 3, "total": 3, "fraction": 1.0,
+                                                         "eta_s": None}
+    store.set_progress(old.id, "processing", 3, 3, 0.95, eta_s=12.5)
+    assert store.job(old.id).eta_s == 12.5
+    store.close()
+
+
 def test_jobs_are_claimed_oldest_first_by_kind(store):
     a, _ = store.create_job("zsweep", {"kind": "zsweep", "n": 1})
     b, _ = store.create_job("process", {"kind": "process"})

@@ -48,7 +48,7 @@ def job_resource(job: JobRecord) -> Job:
     return Job(
         id=job.id, kind=job.kind, state=JobState(job.state), spec=job.spec, created_at=utc(job.created_at),
         started_at=utc(job.started_at), finished_at=utc(job.finished_at),
-        progress={"phase": job.phase, "done": job.done, "total": job.total, "fraction": job.fraction},
+        progress=job.progress,
         error=job.error, warnings=job.warnings, url=base, events_url=f"{base}/events", results_url=f"{base}/results",
     )
 
@@ -203,8 +203,7 @@ async def events(job_id: str, request: Request, _: KeyRecord = Depends(viewer),
         with subscription:
             job = svc.store.job(job_id)
             yield _sse({"type": "state", "job": job.id, "state": job.state, "message": job.error,
-                        "progress": {"phase": job.phase, "done": job.done, "total": job.total,
-                                     "fraction": job.fraction}})
+                        "progress": job.progress})
             if JobState(job.state).finished:
                 return
             while not await request.is_disconnected():

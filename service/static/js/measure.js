@@ -79,8 +79,10 @@ function parseHeights(value) {
 
 function processing() {
   const out = {};
-  for (const name of ["focus_measure", "interpolation"]) if (text(`processing.${name}`)) out[name] = text(`processing.${name}`);
-  for (const name of ["window_px", "min_confidence"]) {
+  for (const name of ["focus_measure", "interpolation", "aggregation"]) {
+    if (text(`processing.${name}`)) out[name] = text(`processing.${name}`);
+  }
+  for (const name of ["window_px", "min_confidence", "afva_epochs"]) {
     const v = numberIfSet(`processing.${name}`);
     if (v !== undefined) out[name] = v;
   }

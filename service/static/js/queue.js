@@ -86,7 +86,8 @@ function update(tr, state, progress, message) {
   stateCell.className = `state state-${state}`;
   tr.querySelector("progress").value = progress.fraction;
   tr.querySelector(".pct").textContent = `${percent(progress.fraction)} ${progress.phase}` +
-    (progress.total ? ` ${progress.done}/${progress.total}` : "");
+    (progress.total ? ` ${progress.done}/${progress.total}` : "") +
+    (progress.eta_s != null && !FINAL.has(state) ? `, about ${Math.round(progress.eta_s)} s left` : "");
   const cancel = tr.querySelector(".cancel");
   if (FINAL.has(state)) {
     cancel.remove();
