@@ -2,8 +2,8 @@
 
 Conventions: heights in µm, invalid points NaN in rasters and absent from point clouds; point x = column *
 ``px_um``, y = row * ``px_um`` (origin at the top-left pixel centre, y growing downwards as in the image), z the
-height. Every file is written to a temporary file beside the target and moved into place with ``os.replace``,
-so a reader never sees half a file.
+height. Every file is written to a temporary file beside the target and moved into place with ``os.replace``
+after an ``fsync``, so neither a reader nor a crash ever leaves half a file under the final name.
 """
 
 from __future__ import annotations
@@ -21,12 +21,18 @@ import tifffile
 
 
 def _atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
-    """Run ``write(tmp_path)`` and move the result to ``path``; the temp file is removed on failure."""
+    """Run ``write(tmp_path)`` and move the result to ``path``; the temp file is removed on failure.
+
+    The data are flushed to disk before the rename: otherwise a power cut soon after can leave the final name
+    pointing at an empty file on file systems that delay allocation.
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         write(tmp)
+        with open(tmp, "rb+") as handle:
+            os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
