@@ -527,7 +527,8 @@ def _normalised_guide(aif: np.ndarray, dtype: np.dtype) -> np.ndarray:
     return (aif - lo) / np.float32(hi - lo) if hi > lo else np.zeros_like(aif)
 
 
-def shape_from_focus(stack: np.ndarray, z_um: Any, **options: Any) -> FocusResult:
+def shape_from_focus(stack: np.ndarray, z_um: Any, *, progress: Callable[[float, float], None] | None = None,
+                     **options: Any) -> FocusResult:
     """Dense height map from a focus stack.
 
     Parameters
@@ -578,6 +579,8 @@ def shape_from_focus(stack: np.ndarray, z_um: Any, **options: Any) -> FocusResul
         Seed of the AFVA weights and training noise; the same seed gives the same result on the same device.
     afva_device : str, default 'auto'
         ``'auto'`` (CUDA when present, else CPU), ``'cpu'``, ``'cuda'`` or ``'cuda:N'``.
+    progress : callable, optional
+        ``progress(fraction, eta_s)``, called during AFVA training (see :meth:`FocusAccumulator.result`).
 
     Returns
     -------
@@ -600,7 +603,7 @@ def shape_from_focus(stack: np.ndarray, z_um: Any, **options: Any) -> FocusResul
     z = check_z(z_um, stack.shape[0])
     acc = FocusAccumulator(**options)
     feed(acc, stack, z)
-    return acc.result()
+    return acc.result(progress)
 
 
 def feed(acc: FocusAccumulator, stack: np.ndarray, z: np.ndarray) -> None:

@@ -20,7 +20,7 @@ from processing import export
 from processing.lightfield import LensletGrid, MlaGeometry, calibrate_grid, correct_frame, depth_from_light_field
 from processing.superres import register, super_resolve
 from service.calibrations import MlaCalibration
-from service.pipeline import depth_summary, sff_options, step_height, write_height_maps
+from service.pipeline import ProgressCallback, depth_summary, sff_options, step_height, write_height_maps
 
 # Offsets spanning less than this (input px) sample the scene at one phase: fusing adds nothing over one frame.
 MIN_USEFUL_SPREAD_PX = 0.1
@@ -79,10 +79,14 @@ def scaled_grid(grid: LensletGrid, scale: int) -> LensletGrid:
 
 
 def light_field_depth(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometry, spec: SnapshotSpec | BurstSpec,
-                      z_um: float, out: Path, warn: Callable[[str], None]) -> tuple[dict, Files]:
-    """Refocusing + depth of a flat-field-corrected frame; writes the height results into ``out``."""
+                      z_um: float, out: Path, warn: Callable[[str], None], progress: ProgressCallback | None = None
+                      ) -> tuple[dict, Files]:
+    """Refocusing + depth of a flat-field-corrected frame; writes the height results into ``out``.
+
+    ``progress(fraction, eta_s)`` is called during AFVA training, as in :meth:`service.pipeline.Pipeline.finish`.
+    """
     depth = depth_from_light_field(frame, grid, geometry, range_um=spec.range_um, n_planes=spec.n_planes, z_um=z_um,
-                                   **sff_options(spec.processing))
+                                   progress=progress, **sff_options(spec.processing))
     origin = (float(depth.x_um[0]), float(depth.y_um[0]))
     files = write_height_maps(out, depth.height_um, depth.confidence, depth.all_in_focus, depth.px_um, origin)
     summary = {**depth_summary(depth.height_um, depth.confidence), "px_um": depth.px_um, "origin_um": list(origin),
@@ -98,7 +102,7 @@ def light_field_depth(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometr
 
 
 def snapshot(frames: np.ndarray, calibration: MlaCalibration, spec: SnapshotSpec, z_um: float, out: Path,
-             warn: Callable[[str], None]) -> tuple[dict, Files]:
+             warn: Callable[[str], None], progress: ProgressCallback | None = None) -> tuple[dict, Files]:
     """Average, flat-field correct with the calibration's white image, refocus and compute depth."""
     raw = frames.astype(np.float32).mean(axis=0)
     if raw.shape != tuple(calibration.grid.image_shape):
@@ -106,12 +110,12 @@ def snapshot(frames: np.ndarray, calibration: MlaCalibration, spec: SnapshotSpec
                          f"made on {calibration.grid.image_shape[1]}x{calibration.grid.image_shape[0]} px (ROI "
                          "changed?): run a calibrate_mla job")
     summary, files = light_field_depth(correct_frame(raw, white=calibration.white), calibration.grid,
-                                       calibration.geometry, spec, z_um, out, warn)
+                                       calibration.geometry, spec, z_um, out, warn, progress)
     return {"frames_averaged": int(len(frames)), **summary}, files
 
 
 def burst(frames: np.ndarray, timestamps_ns: list[int], spec: BurstSpec, calibration: MlaCalibration | None,
-          z_um: float, out: Path, warn: Callable[[str], None]) -> tuple[dict, Files]:
+          z_um: float, out: Path, warn: Callable[[str], None], progress: ProgressCallback | None = None) -> tuple[dict, Files]:
     """Register and super-resolve the burst; with a calibration (autostereoscopic head) also refocus + depth.
 
     The report lists each frame's offset against frame 0 with its exposure-start time (seed 000's jitter analysis,
@@ -147,7 +151,7 @@ def burst(frames: np.ndarray, timestamps_ns: list[int], spec: BurstSpec, calibra
     if calibration is not None:
         geometry = replace(calibration.geometry, pixel_um=calibration.geometry.pixel_um / spec.scale)
         summary["lightfield"], depth_files = light_field_depth(enhanced, scaled_grid(calibration.grid, spec.scale),
-                                                               geometry, spec, z_um, out, warn)
+                                                               geometry, spec, z_um, out, warn, progress)
         files += depth_files
     return summary, files
 

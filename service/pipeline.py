@@ -31,6 +31,8 @@ _SFF_OPTIONS = {"focus_measure": "measure", "window_px": "window", "interpolatio
                 "refine": "refine", "min_confidence": "min_confidence", "aggregation": "aggregation",
                 "afva_epochs": "afva_epochs", "afva_seed": "afva_seed"}
 _EFF_OPTIONS = {"eff_upper": "upper", "eff_lower": "lower"}
+ProgressCallback = Callable[[float, float], None]
+"""``progress(fraction, eta_s)`` of a long processing step (AFVA training); raising in it stops the step."""
 _MEDIA_TYPES = {".tiff": "image/tiff", ".png": "image/png", ".ply": "application/x-ply", ".json": "application/json"}
 
 
@@ -108,7 +110,7 @@ class Pipeline:
         self._processing_s += time.perf_counter() - started
 
     def finish(self, job_id: str, warn: Callable[[str], None],
-               progress: Callable[[float, float], None] | None = None) -> list[ResultRecord]:
+               progress: ProgressCallback | None = None) -> list[ResultRecord]:
         """Finish processing and write the result files; returns them for the results listing.
 
         ``progress(fraction, eta_s)`` is called while AFVA trains (:meth:`processing.sff.FocusAccumulator.result`);

@@ -34,7 +34,7 @@ from service.acquire import JobCancelled, RawWriter, acquire_frames, acquire_zsw
 from service.calibrations import MlaCalibration, MlaCalibrations, NoCalibration
 from service.events import EventBus
 from service.files import DataDir, write_json
-from service.pipeline import Pipeline, result_record, run_info
+from service.pipeline import Pipeline, ProgressCallback, result_record, run_info
 from service.stacks import load_stack
 from service.store import JobRecord, Store
 
@@ -63,6 +63,16 @@ class JobContext:
     def progress(self, phase: str, done: int, total: int, fraction: float, eta_s: float | None = None) -> None:
         self._queue.store.set_progress(self.id, phase, done, total, min(1.0, fraction), eta_s)
         self._queue.publish(self.id, "progress")
+
+    def processing_progress(self, total: int) -> ProgressCallback:
+        """The callback of a long processing step (AFVA training): reports it after the acquisition's share, with
+        the step's time estimate, and stops it with :class:`JobCancelled` when the job is to stop."""
+        def report(fraction: float, eta_s: float) -> None:
+            if self.cancelled():
+                raise JobCancelled("cancelled while processing")
+            self.progress("processing", total, total, _ACQUISITION_SHARE + (1 - _ACQUISITION_SHARE) * fraction,
+                          eta_s)
+        return report
 
     def warn(self, message: str) -> None:
         log.warning("job %s: %s", self.id, message)
@@ -277,11 +287,14 @@ class JobQueue:
                 files = [("grid.json", f"Lenslet grid of calibration {record['version']} (now current).")]
             elif isinstance(spec, SnapshotSpec):
                 summary["lightfield"], files = lightfield.snapshot(frames, calibration, spec, z_um, results,
-                                                                   context.warn)
+                                                                   context.warn, context.processing_progress(total))
             else:
                 timestamps_ns = [record.frame["timestamp_ns"] for record in writer.slices]
                 summary["burst"], files = lightfield.burst(frames, timestamps_ns, spec, calibration, z_um, results,
-                                                           context.warn)
+                                                           context.warn, context.processing_progress(total))
+        except JobCancelled as exc:
+            context.finish("cancelled", f"{exc}; raw data is kept")
+            return
         except (ValueError, FileNotFoundError) as exc:
             context.finish("failed", f"processing failed: {exc}; raw data is kept")
             return
@@ -318,17 +331,9 @@ class JobQueue:
 
     def _write_results(self, context: JobContext, pipeline: Pipeline) -> None:
         total = context.job.total
-
-        def processing(fraction: float, eta_s: float) -> None:
-            # Called between AFVA epochs, the one finishing step long enough to be worth cancelling.
-            if context.cancelled():
-                raise JobCancelled("cancelled while processing")
-            context.progress("processing", total, total, _ACQUISITION_SHARE + (1 - _ACQUISITION_SHARE) * fraction,
-                             eta_s)
-
         context.progress("processing", total, total, _ACQUISITION_SHARE)
         try:
-            results = pipeline.finish(context.id, context.warn, processing)
+            results = pipeline.finish(context.id, context.warn, context.processing_progress(total))
         except JobCancelled as exc:
             context.finish("cancelled", f"{exc}; raw data is kept")
             return

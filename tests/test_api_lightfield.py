@@ -16,6 +16,7 @@ import tifffile
 
 from drivers.config import MlaConfig, load_config
 from drivers.sim.world import world_from_config
+from service.client import Client
 from test_api_support import REPO, ServerProcess, wait_for, write_config
 
 GAP_UM = MlaConfig().gap_um  # 7000 µm: the thin-lens gap of the default design
@@ -181,6 +182,21 @@ def test_burst_on_the_mla_head_refocuses_the_enhanced_frame(client, world):
     print(f"MLA burst (bicubic x2): coverage {valid.sum() / inside.sum():.3f}, "
           f"RMSE {np.sqrt(np.mean(error ** 2)):.1f} um, median |error| {np.median(np.abs(error)):.1f} um")
     assert np.median(np.abs(error)) < 0.3 * STEP_UM
+
+
+def test_snapshot_with_afva_reports_training_progress(client, mla_server):
+    if client.get("/api/v1/calibrations/mla").json()["current"] is None:
+        assert run_job(client, {"kind": "calibrate_mla", "frames": 2, "gap_um": GAP_UM})["state"] == "succeeded"
+    events = []
+    with Client(mla_server.url, mla_server.key) as api:
+        job = api.submit({"kind": "snapshot", "range_um": [-0.5 * STEP_UM, 1.5 * STEP_UM], "n_planes": 16,
+                          "processing": {"aggregation": "afva", "afva_epochs": 2}})
+        done = api.wait(job.id, on_event=events.append)
+    assert done.state == "succeeded", done.error
+    assert any(e.progress.phase == "processing" and e.progress.eta_s is not None for e in events)
+    report = json.loads(result(client, done.model_dump(mode="json"), "report.json"))
+    assert report["lightfield"]["options"]["aggregation"] == "afva"
+    assert report["lightfield"]["options"]["afva_epochs"] == 2
 
 
 def test_light_field_bad_input(client):
