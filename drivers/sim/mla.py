@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from drivers.sim._validate import check_positive
-from drivers.sim.optics import Z_REUSE_UM, DefocusRenderer, MicroscopeOptics, Objective, vignetting_map
+from drivers.sim.optics import Z_REUSE_UM, DefocusRenderer, MicroscopeOptics, Objective, check_sampling, vignetting_map
 from drivers.sim.surfaces import Surface
 
 PACKINGS = ("rectangular", "hexagonal")
@@ -153,11 +153,7 @@ class MlaRenderer:
     """
 
     def __init__(self, surface: Surface, optics: MlaOptics) -> None:
-        if not np.isclose(surface.px_um, optics.px_um, rtol=1e-6):
-            raise ValueError(
-                f"surface.px_um ({surface.px_um}) differs from optics.px_um ({optics.px_um} = sensor_pixel_um / "
-                "magnification); build the surface at the optics' sampling"
-            )
+        check_sampling(surface, optics)
         self.surface = surface
         self.optics = optics
         h, w = surface.shape

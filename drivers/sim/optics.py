@@ -110,11 +110,7 @@ class DefocusRenderer:
     """
 
     def __init__(self, surface: Surface, optics: MicroscopeOptics) -> None:
-        if not np.isclose(surface.px_um, optics.px_um, rtol=1e-6):
-            raise ValueError(
-                f"surface.px_um ({surface.px_um}) differs from optics.px_um ({optics.px_um} = sensor_pixel_um / "
-                "magnification); build the surface at the optics' sampling"
-            )
+        check_sampling(surface, optics)
         self.surface = surface
         self.optics = optics
         self._albedo = np.ascontiguousarray(surface.albedo, dtype=np.float32)
@@ -172,6 +168,15 @@ class DefocusRenderer:
         if self._gain is not None:
             out *= self._gain
         return out
+
+
+def check_sampling(surface: Surface, optics: Objective) -> None:
+    """Renderers map surface pixels to sensor pixels one to one: refuse a surface sampled otherwise."""
+    if not np.isclose(surface.px_um, optics.px_um, rtol=1e-6):
+        raise ValueError(
+            f"surface.px_um ({surface.px_um}) differs from optics.px_um ({optics.px_um} = sensor_pixel_um / "
+            "magnification); build the surface at the optics' sampling"
+        )
 
 
 def vignetting_map(shape: tuple[int, int], vignetting: float) -> np.ndarray | None:
