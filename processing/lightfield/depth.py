@@ -126,7 +126,8 @@ class LightFieldDepth:
 def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometry, *,
                            range_um: tuple[float, float] | None = None, n_planes: int = 64,
                            disparities_px: Any = None, z_um: float = 0.0, radius_px: float | None = None,
-                           min_views: float = 2.0, step_px: float | None = None, device: str = "auto",
+                           min_views: float = 2.0, min_view_fraction: float = 0.98, step_px: float | None = None,
+                           device: str = "auto",
                            **sff_options: Any) -> LightFieldDepth:
     """Height map from one light-field frame.
 
@@ -151,6 +152,10 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
         EI trim radius, see :func:`~processing.lightfield.extract_elemental_images`.
     min_views : float
         Pixels seen by fewer EIs (aperture-weighted) at some plane are invalid.
+    min_view_fraction : float in [0, 1]
+        Pixels whose views fall below this fraction of those of a point with all its lenses around it
+        (:attr:`~processing.lightfield.RefocusedStack.full_views`: the border of the lens array, dead lenslets) are
+        invalid, and the stack there is made the same in every plane before shape from focus.
     step_px : float, optional
         Object sampling, see :func:`~processing.lightfield.refocus`.
     device : {'auto', 'cpu', 'numpy', 'cuda'}
@@ -187,17 +192,26 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
             planes = np.linspace(ends[0], ends[1], int(n_planes))
     else:
         planes = np.asarray(disparities_px, np.float64)
+    if not 0.0 <= float(min_view_fraction) <= 1.0:
+        raise ValueError(f"min_view_fraction must be in [0, 1], got {min_view_fraction!r}")
     eis = extract_elemental_images(frame, grid, radius_px=radius_px)
     stack = refocus(eis, planes, step_px=step_px, device=device)
-    result = shape_from_focus(stack.stack, stack.disparity_px, **{**SFF_DEFAULTS, **sff_options})
+    few = stack.views < max(float(min_views), float(min_view_fraction) * stack.full_views)
+    # Where a point lacks part of its lenses' views, its refocused images are made of the views on one side, and
+    # where that set ends moves with the plane; aggregated into the windows of the points next to it, this pulled
+    # their focus peaks by up to 25 um over the outer 20 pixels. There the stack gets the same image in every
+    # plane (the mean over the planes), which adds the same focus to every plane of the neighbours' curves.
+    images = np.where(few[None], stack.stack.mean(axis=0)[None], stack.stack) if few.any() else stack.stack
+    result = shape_from_focus(images, stack.disparity_px, **{**SFF_DEFAULTS, **sff_options})
     disparity = result.depth_um.copy()
-    disparity[stack.views < float(min_views)] = np.nan
+    disparity[few] = np.nan
     height = geometry.height_um(disparity, z_um).astype(np.float32)
     x_um, y_um = stack.lateral_um(geometry.pixel_um, geometry.magnification)
     return LightFieldDepth(height_um=height, disparity_px=disparity.astype(np.float32),
                            confidence=result.confidence, all_in_focus=result.all_in_focus, x_um=x_um, y_um=y_um,
                            views=stack.views, planes_px=stack.disparity_px, focus=result,
                            options=dict(n_planes=len(planes), z_um=float(z_um), min_views=float(min_views),
+                                        min_view_fraction=float(min_view_fraction),
                                         radius_px=eis.radius_px, step_px=stack.step_px, **result.options))
 
 

@@ -9,9 +9,10 @@ lens. Refocusing at the plane of disparity ``d`` therefore sums every EI shifted
     R_d(y) = sum_n M_n(y + d q_n) E_n(y + d q_n) / sum_n M_n(y + d q_n)
 
 where ``M`` is the EI's valid aperture: the points of disparity ``d`` add up in register at their position
-``y = a`` and the others are spread out. ``y`` is a common canvas (EI-local pixels of the reference lens) for every
-plane, so a point's focus curve over the stack lies at one canvas pixel and shape from focus applies directly. The
-shifts are sub-pixel (bilinear, which also weights the aperture's edge) and the sum is normalised by the overlap.
+``y = a`` and the others are spread out. Written on the object (``P = c_ref - y pitch / d``, sensor pixels at the
+intermediate image, the same grid for every plane), ``R_d(P) = sum_n M E_n(u_n) / sum_n M`` with
+``u_n = (d / pitch) (c_n - P)``: each EI is resampled once, directly at those positions (see :func:`refocus`), and
+the sum is normalised by the overlap.
 
 References
 ----------
@@ -51,6 +52,9 @@ class ElementalImages:
         (2,) the reference lens centre (the lit lens nearest the mean of the lit centres).
     pitch_px, radius_px
         Lattice pitch and the aperture radius (half-side for a square aperture) in pixels.
+    cell_px2
+        Sensor area per lenslet (``|det basis|``: ``pitch^2`` rectangular, ``pitch^2 sqrt(3) / 2`` hexagonal);
+        None means ``pitch_px ** 2``.
     """
 
     images: np.ndarray
@@ -60,6 +64,7 @@ class ElementalImages:
     reference_px: np.ndarray
     pitch_px: float
     radius_px: float
+    cell_px2: float | None = None
 
 
 def correct_frame(raw: np.ndarray, *, dark: np.ndarray | None = None, white: np.ndarray | None = None,
@@ -167,7 +172,8 @@ def extract_elemental_images(frame: np.ndarray, grid: LensletGrid, *, radius_px:
     mean = centers.mean(axis=0)
     ref = centers[np.argmin(np.hypot(*(centers - mean).T))]
     return ElementalImages(images=images, aperture=mask, centers_px=centers, q=(centers - ref) / pitch,
-                           reference_px=ref, pitch_px=pitch, radius_px=radius)
+                           reference_px=ref, pitch_px=pitch, radius_px=radius,
+                           cell_px2=float(abs(np.linalg.det(grid.basis_px))))
 
 
 @dataclass(frozen=True)
@@ -183,6 +189,10 @@ class RefocusedStack:
         (K,) disparity of each plane, in pixels per pitch.
     views
         (H, W) float32, the smallest aperture-weighted number of EIs that reached the pixel over all planes.
+    full_views
+        The mean of ``views`` for a point with all its lenses around it, ``sum(aperture) (pitch / max|d|)^2 /
+        cell_px2`` (the footprint of an EI on the object grid shrinks as ``1 / |d|``); less means that part of the
+        lenses that should see the point are missing (border of the array, dead lenslets).
     xi_origin_px, step_px
         Pixel ``[i, j]`` is the object point ``xi = xi_origin_px - step_px * (j, i)``, where ``xi = c_ref - M X`` in
         sensor pixels (``X`` the lateral object position, ``M`` the objective's magnification). The EIs are
@@ -200,6 +210,7 @@ class RefocusedStack:
     step_px: float
     reference_px: np.ndarray
     pitch_px: float
+    full_views: float
 
     def lateral_um(self, pixel_um: float, magnification: float) -> tuple[np.ndarray, np.ndarray]:
         """(W,) and (H,) object positions X (columns) and Y (rows) in µm, ``(c_ref - xi) * pixel_um / M``.
@@ -228,52 +239,46 @@ def _check_disparities(disparities_px: Any) -> np.ndarray:
     return d
 
 
-def _keys_weights(f: np.ndarray) -> np.ndarray:
-    """(..., 4) cubic-convolution weights (Keys, a = -0.5) of the taps at -1, 0, 1, 2 for sub-pixel phase f."""
-    a = -0.5
-    x = np.stack([1 + f, f, 1 - f, 2 - f], axis=-1)
-    near = ((a + 2) * x - (a + 3)) * x * x + 1
-    far = ((a * x - 5 * a) * x + 8 * a) * x - 4 * a
-    return np.where(x <= 1, near, far).astype(np.float32)
+# Lanczos lobes of the resampling kernel: 3 (six taps) keeps the EIs' band to < 0.5 % at every phase, where the
+# four-tap cubic convolution loses up to a few per cent at half-pixel phases (docs/lightfield.md).
+_LOBES = 3
 
 
-def _plane_layout(eis: ElementalImages, d: float, origin: np.ndarray):
-    """Integer canvas offsets (N, 2, x then y) of the shifted EIs and their tap weights (N, 2, 4) for plane d.
+def _lanczos(x: np.ndarray) -> np.ndarray:
+    """Lanczos kernel ``sinc(x) sinc(x / a)`` for ``|x| < a`` (a = _LOBES), 0 outside."""
+    return np.where(np.abs(x) < _LOBES, np.sinc(x) * np.sinc(x / _LOBES), 0.0)
 
-    Canvas pixel y samples EI index ``y + s + half`` (s = d q_n). Bilinear taps would blur each EI by an amount
-    that depends on its sub-pixel phase, which favours planes where the shifts happen to be whole pixels; the
-    cubic-convolution taps pass the band an EI carries nearly unchanged at every phase.
+
+def _sampling_matrices(start: np.ndarray, rate: float, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Matrices that resample each EI along one axis directly onto the output grid.
+
+    Output index ``j`` of EI ``n`` samples the EI at index ``start[n] - rate * j``; only the ``j`` whose sample lies
+    on the EI are kept, as ``j = first[n] + t``, ``t < count``.
+
+    Returns
+    -------
+    B, first
+        (N, S, count) float32 with ``(E @ B)[:, t] = sum_k E[:, k] K(k - x_t)`` (Lanczos taps normalised to sum 1,
+        taps off the EI dropped: the aperture is 0 there) and (N,) int64 ``first``.
     """
-    half = eis.images.shape[1] // 2
-    s = d * eis.q
-    fl = np.floor(s)
-    # Shifted pixel k' takes taps k' .. k' + 3 of the EI, centred between k' + 1 and k' + 2.
-    return (-fl - half - origin + 1).astype(np.int64), _keys_weights(s - fl)
-
-
-def _banded(w: np.ndarray, size: int) -> np.ndarray:
-    """(N, 4) tap weights -> (N, S, S-3) matrices B with ``(E @ B)[:, k] = sum_t w[t] E[:, k + t]``."""
-    m = size - 3
-    band = np.zeros((len(w), size, m), np.float32)
-    k = np.arange(m)
-    for t in range(4):
-        band[:, k + t, k] = w[:, t, None]
-    return band
-
-
-def _shift_numpy(values: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(N, C, S, S) -> (N, C, S-3, S-3): each EI resampled with its own 4-tap weights along x, then y.
-
-    As two batched matrix products (``Wy^T E Wx``), which stream the data twice instead of eight times.
-    """
-    n, c, size, _ = values.shape
-    along_x = np.matmul(values.reshape(n, c * size, size), _banded(w[:, 0], size)).reshape(n, c, size, size - 3)
-    return np.matmul(_banded(w[:, 1], size).transpose(0, 2, 1)[:, None], along_x)
+    n = len(start)
+    first = np.ceil(np.minimum(start, start - (size - 1)) / rate if rate > 0 else start / rate).astype(np.int64)
+    count = int(np.floor((size - 1) / abs(rate))) + 1
+    x = start[:, None] - rate * (first[:, None] + np.arange(count)[None, :])  # (N, count) EI index sampled
+    k0 = np.floor(x).astype(np.int64) - (_LOBES - 1)
+    taps = k0[..., None] + np.arange(2 * _LOBES)  # (N, count, T)
+    w = _lanczos(x[..., None] - taps)
+    w /= w.sum(axis=-1, keepdims=True)
+    on = (taps >= 0) & (taps < size)
+    nn, tt, _ = np.nonzero(on)
+    b = np.zeros((n, size, count), np.float32)
+    b[nn, taps[on], tt] = w[on]
+    return b, first
 
 
 def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None = None,
             device: str = "auto") -> RefocusedStack:
-    """Shift-and-sum refocusing of the EIs into one image per disparity plane.
+    """Shift-and-sum refocusing of the EIs into one image per disparity plane, on one object grid.
 
     Parameters
     ----------
@@ -295,10 +300,17 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
 
     Notes
     -----
-    On the canvas ``y`` a plane of disparity ``d'`` shows the scene magnified by ``d / d'`` around each point of
-    disparity ``d``, so a focus measure would favour the planes of small disparity (finer-looking texture). Each
-    plane is therefore resampled at ``y = (d' / pitch) xi`` on one object grid ``xi`` (cubic), where only the
-    defocus differs between planes.
+    Plane ``d'`` at the object point ``P = c_ref - xi`` (sensor pixels at the intermediate image) is
+
+        R(P) = sum_n w(u_n) E_n(u_n) / sum_n w(u_n),    u_n = (d' / pitch) (c_n - P),
+
+    the EIs' samples of the point as seen from lens ``n`` if it lay at disparity ``d'``; the object grid is the same
+    for every plane, so a point's focus curve lies at one pixel. Each EI is resampled once, directly at its
+    ``u_n`` (separable Lanczos-3, as two batched matrix products per plane), and the patches are summed on the
+    output grid. The focus curves of these light fields vary by a few per cent over the whole range, so an
+    interpolation whose attenuation depends on the plane (a canvas of whole-pixel shifts resampled per plane, as
+    in a first version, with cubic taps) moved the focus peaks by up to 10 um; resampling each EI once, at phases
+    that differ between the EIs, does not.
 
     References
     ----------
@@ -315,29 +327,33 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     step = pitch / float(np.abs(d).max()) if step_px is None else float(step_px)
     if not (np.isfinite(step) and step > 0):
         raise ValueError(f"step_px must be a positive number, got {step_px!r}")
-    # Canvas: every y with y + d q_n inside some EI for some plane; object grid: its union over the planes.
-    ext = np.concatenate([-dk * eis.q for dk in d])
-    lo = np.floor(ext.min(axis=0)) - half - 1
-    hi = np.ceil(ext.max(axis=0)) + half + 1
-    wc, hc = (hi - lo + 1).astype(np.int64)
-    # Object grid: the part every plane covers (elsewhere a focus curve would be cut off).
-    q_lo, q_hi = (-eis.q).min(axis=0), (-eis.q).max(axis=0)
+    # Object grid: the part every plane covers (elsewhere a focus curve would be cut off); P grows with the index.
     edge = eis.radius_px * pitch / float(np.abs(d).max())
-    xi0, xi1 = pitch * q_lo - edge, pitch * q_hi + edge  # xi = (pitch / d) (-d q): the same for either sign
-    wo, ho = (np.floor((xi1 - xi0) / step) + 1).astype(np.int64)
-    # Plane d samples the canvas at index (d / pitch) (xi0 + step * j) - lo: one affine map per plane.
-    maps = [np.array([[dk * step / pitch, 0.0, dk * xi0[0] / pitch - lo[0]],
-                      [0.0, dk * step / pitch, dk * xi0[1] / pitch - lo[1]]]) for dk in d]
+    p_lo, p_hi = eis.centers_px.min(axis=0) - edge, eis.centers_px.max(axis=0) + edge
+    wo, ho = (np.floor((p_hi - p_lo) / step) + 1).astype(np.int64)
+    p0 = p_hi - step * np.array([wo - 1, ho - 1], np.float64)
     values = np.stack([eis.images * eis.aperture, np.broadcast_to(eis.aperture, eis.images.shape)], axis=1)
-    if device == "numpy":
-        stack, views = _refocus_numpy(values, eis, d, lo, (hc, wc), maps, (ho, wo))
-    else:
-        stack, views = _refocus_torch(values, eis, d, lo, (hc, wc), maps, (ho, wo), device)
-    # Computed along +xi; handed out upright (along +X, i.e. -xi).
-    last = xi0 + step * np.array([wo - 1, ho - 1], np.float64)
-    return RefocusedStack(stack=np.ascontiguousarray(stack[:, ::-1, ::-1]), disparity_px=d,
-                          views=np.ascontiguousarray(views[::-1, ::-1]), xi_origin_px=last, step_px=step,
-                          reference_px=eis.reference_px, pitch_px=pitch)
+    run = _refocus_numpy if device == "numpy" else _refocus_torch
+    stack, views = run(values, eis, d, p0, step, (ho, wo), device)
+    cell = pitch ** 2 if eis.cell_px2 is None else eis.cell_px2
+    full = float(eis.aperture.sum()) * (pitch / float(np.abs(d).max())) ** 2 / cell
+    return RefocusedStack(stack=stack, disparity_px=d, views=views, xi_origin_px=eis.reference_px - p0, step_px=step,
+                          reference_px=eis.reference_px, pitch_px=pitch, full_views=full)
+
+
+def _plane_matrices(eis: ElementalImages, dk: float, p0: np.ndarray, step: float, size: int):
+    """Per-axis sampling matrices and patch origins of plane ``dk``: ((Bx, first_x), (By, first_y))."""
+    start = dk / eis.pitch_px * (eis.centers_px - p0) + size // 2  # EI index at output index 0, (N, 2)
+    rate = dk * step / eis.pitch_px
+    return _sampling_matrices(start[:, 0], rate, size), _sampling_matrices(start[:, 1], rate, size)
+
+
+def _padding(fx: np.ndarray, fy: np.ndarray, cx: int, cy: int, out_shape: tuple[int, int]):
+    """Margins (x, y) and shape (rows, columns) of an accumulator that holds every patch: EIs at the border of
+    the object grid reach beyond it."""
+    ho, wo = out_shape
+    px, py = max(0, -int(fx.min())), max(0, -int(fy.min()))
+    return (px, py), (max(ho, int(fy.max()) + cy) + py, max(wo, int(fx.max()) + cx) + px)
 
 
 def _cuda_available() -> bool:
@@ -348,71 +364,51 @@ def _cuda_available() -> bool:
     return bool(torch.cuda.is_available())
 
 
-def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, origin: np.ndarray,
-                   shape: tuple[int, int], maps: list[np.ndarray], out_shape: tuple[int, int]
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    import cv2
-
-    hc, wc = shape
+def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
+                   out_shape: tuple[int, int], device: str) -> tuple[np.ndarray, np.ndarray]:
     ho, wo = out_shape
-    m = values.shape[2] - 3
-    stack = np.empty((len(d), ho, wo), np.float32)
+    n, _, size, _ = values.shape
+    flat = values.reshape(n, 2 * size, size)
+    stack = np.zeros((len(d), ho, wo), np.float32)
     views = np.full((ho, wo), np.inf, np.float32)
-    acc = np.empty((2, hc, wc), np.float32)
-    flags = cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP
     for k, dk in enumerate(d):
-        offs, taps = _plane_layout(eis, dk, origin)
-        shifted = _shift_numpy(values, taps)
-        acc.fill(0.0)
-        for (ox, oy), patch in zip(offs, shifted):
-            acc[:, oy:oy + m, ox:ox + m] += patch
-        num = cv2.warpAffine(acc[0], maps[k], (wo, ho), flags=flags, borderMode=cv2.BORDER_CONSTANT)
-        den = cv2.warpAffine(acc[1], maps[k], (wo, ho), flags=flags, borderMode=cv2.BORDER_CONSTANT)
-        ok = den > 1e-3
-        stack[k] = 0.0
-        np.divide(num, den, out=stack[k], where=ok)
+        (bx, fx), (by, fy) = _plane_matrices(eis, dk, p0, step, size)
+        cx, cy = bx.shape[2], by.shape[2]
+        patches = np.matmul(by.transpose(0, 2, 1)[:, None], np.matmul(flat, bx).reshape(n, 2, size, cx))
+        (px, py), (hp, wp) = _padding(fx, fy, cx, cy, out_shape)
+        acc = np.zeros((2, hp, wp), np.float32)
+        for x0, y0, patch in zip(fx + px, fy + py, patches):
+            acc[:, y0:y0 + cy, x0:x0 + cx] += patch
+        num, den = acc[0, py:py + ho, px:px + wo], acc[1, py:py + ho, px:px + wo]
+        np.divide(num, den, out=stack[k], where=den > 1e-3)
         np.minimum(views, den, out=views)
     return stack, np.maximum(views, 0.0)
 
 
-def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, origin: np.ndarray,
-                   shape: tuple[int, int], maps: list[np.ndarray], out_shape: tuple[int, int], device: str
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
+                   out_shape: tuple[int, int], device: str) -> tuple[np.ndarray, np.ndarray]:
     import torch
-    import torch.nn.functional as F
 
     if device == "cuda" and not torch.cuda.is_available():
         raise ValueError("device 'cuda' was asked for, but torch sees no CUDA device")
     dev = torch.device(device)
-    hc, wc = shape
     ho, wo = out_shape
     n, _, size, _ = values.shape
-    m = size - 3
-    v = torch.from_numpy(np.ascontiguousarray(values)).to(dev)
-    local = torch.arange(m, device=dev)
-    jj = torch.arange(wo, device=dev, dtype=torch.float64)
-    ii = torch.arange(ho, device=dev, dtype=torch.float64)
-    stack = torch.empty((len(d), ho, wo), dtype=torch.float32, device=dev)
+    v = torch.from_numpy(np.ascontiguousarray(values)).to(dev).reshape(n, 2 * size, size)
+    stack = torch.zeros((len(d), ho, wo), dtype=torch.float32, device=dev)
     views = torch.full((ho, wo), float("inf"), dtype=torch.float32, device=dev)
     for k, dk in enumerate(d):
-        offs, taps = _plane_layout(eis, dk, origin)
-        wx = torch.from_numpy(_banded(taps[:, 0], size)).to(dev)
-        wy = torch.from_numpy(_banded(taps[:, 1], size)).to(dev).transpose(1, 2)
-        along_x = torch.bmm(v.reshape(n, 2 * size, size), wx).reshape(n, 2, size, m)
-        shifted = torch.matmul(wy[:, None], along_x)
-        o = torch.from_numpy(offs).to(dev)
-        flat = ((o[:, 1, None, None] + local[None, :, None]) * wc + o[:, 0, None, None] + local[None, None, :])
-        acc = torch.zeros((2, hc * wc), dtype=torch.float32, device=dev)
-        acc.index_add_(1, flat.reshape(-1), shifted.permute(1, 0, 2, 3).reshape(2, -1))
-        # Same affine resampling as cv2.warpAffine (cubic, a = -0.75), in grid_sample's [-1, 1] coordinates.
-        a, tx, ty = maps[k][0, 0], maps[k][0, 2], maps[k][1, 2]
-        gx = (2.0 * (a * jj + tx) / (wc - 1) - 1.0)[None, :].expand(ho, wo)
-        gy = (2.0 * (a * ii + ty) / (hc - 1) - 1.0)[:, None].expand(ho, wo)
-        grid = torch.stack([gx, gy], dim=-1)[None].to(torch.float32)
-        res = F.grid_sample(acc.reshape(1, 2, hc, wc), grid, mode="bicubic", padding_mode="zeros",
-                            align_corners=True)[0]
-        ok = res[1] > 1e-3
-        stack[k] = torch.where(ok, res[0] / torch.where(ok, res[1], torch.ones_like(res[1])),
-                               torch.zeros_like(res[0]))
-        views = torch.minimum(views, res[1])
+        (bx, fx), (by, fy) = _plane_matrices(eis, dk, p0, step, size)
+        cx, cy = bx.shape[2], by.shape[2]
+        along_x = torch.bmm(v, torch.from_numpy(bx).to(dev)).reshape(n, 2, size, cx)
+        patches = torch.matmul(torch.from_numpy(by).to(dev).transpose(1, 2)[:, None], along_x)
+        (px, py), (hp, wp) = _padding(fx, fy, cx, cy, out_shape)
+        rows = torch.from_numpy(fy + py).to(dev)[:, None, None] + torch.arange(cy, device=dev)[None, :, None]
+        cols = torch.from_numpy(fx + px).to(dev)[:, None, None] + torch.arange(cx, device=dev)[None, None, :]
+        acc = torch.zeros((2, hp * wp), dtype=torch.float32, device=dev)
+        acc.index_add_(1, (rows * wp + cols).reshape(-1), patches.permute(1, 0, 2, 3).reshape(2, -1))
+        acc = acc.reshape(2, hp, wp)[:, py:py + ho, px:px + wo]
+        ok = acc[1] > 1e-3
+        stack[k] = torch.where(ok, acc[0] / torch.where(ok, acc[1], torch.ones_like(acc[1])), stack[k])
+        views = torch.minimum(views, acc[1])
     return stack.cpu().numpy(), views.clamp(min=0.0).cpu().numpy()
