@@ -17,6 +17,7 @@ import torch
 
 from drivers.sim import render_focus_stack, surfaces
 from processing.superres import RegistrationError, degrade, map_super_resolve, register, shift_and_add, super_resolve
+from processing.superres.classical import _SeparableOperator
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from superres_data import load_gray, make_burst, texture  # noqa: E402
@@ -65,6 +66,25 @@ def test_forward_model_half_pixel_shift_at_x2_is_one_output_pixel():
     lr = degrade(hr, [[0.5, 0.0]], 2, psf_sigma_px=0.4, margin_px=5)
     ref = degrade(np.roll(hr, 1, axis=1), [[0.0, 0.0]], 2, psf_sigma_px=0.4, margin_px=5)
     assert np.abs(lr - ref).max() < 1e-5
+
+
+@pytest.mark.parametrize(("scale", "psf_sigma_px"), [(2, 0.3), (4, 0.3), (4, 0.0), (3, 0.6)])
+def test_solver_operator_is_the_forward_model_and_its_adjoint(scale, psf_sigma_px):
+    """The classical solver's spatial kernels reproduce the Fourier forward model; its adjoint is the transpose."""
+    rng = np.random.default_rng(scale)
+    shifts = rng.uniform(-1.5, 1.5, (3, 2))
+    shifts[0] = 0.0
+    rows, cols = 24, 36
+    op = _SeparableOperator(shifts, scale, psf_sigma_px, rows, cols, torch.device("cpu"))
+    m = op.margin
+    hr = texture(2, 256)[:(rows + 2 * m) * scale, :(cols + 2 * m) * scale]
+    ref = degrade(hr, shifts, scale, psf_sigma_px, margin_px=m)
+    got = op.forward(torch.from_numpy(hr)).numpy().transpose(1, 0, 2)
+    assert got.shape == ref.shape == (3, rows, cols)
+    assert np.abs(got - ref).max() < 1e-3  # the kernels' cut tails; 8-bit quantisation is 4e-3
+    x, r = torch.randn(hr.shape, dtype=torch.float64), torch.randn(rows, 3, cols, dtype=torch.float64)
+    op.wy, op.wx = op.wy.double(), op.wx.double()
+    assert float((op.forward(x) * r).sum()) == pytest.approx(float((x * op.adjoint(r)).sum()), rel=1e-9)
 
 
 def test_forward_model_rejects_bad_input():

@@ -5,10 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import torch
-from scipy.fft import next_fast_len
 
 from ._checks import check_burst, check_scale, check_shifts, resolve_device
-from .forward import fold_decimate, fold_margin_px, transfer_function
+from .forward import axis_kernels
 
 # Charbonnier smoothing of |.|: a differentiable L1 that L-BFGS can minimise; far below the noise of 8-bit frames.
 _EPS = 1e-3
@@ -49,23 +48,23 @@ def shift_and_add(frames, shifts_px, scale: int) -> np.ndarray:
 def _shift_and_add(stack: np.ndarray, shifts: np.ndarray, scale: int) -> np.ndarray:
     k, rows, cols = stack.shape
     out_rows, out_cols = rows * scale, cols * scale
-    acc = np.zeros(out_rows * out_cols)
-    count = np.zeros(out_rows * out_cols)
-    i = np.arange(rows)[:, None]
-    j = np.arange(cols)[None, :]
+    acc = np.zeros((out_rows, out_cols), np.float32)
+    count = np.zeros((out_rows, out_cols), np.float32)
     for frame, (dx, dy) in zip(stack, shifts):
-        # Pixel (i, j) of this frame saw the scene at input coordinate (i - dy, j - dx); pixel centres of the
-        # output grid sit at (n + 0.5) / scale - 0.5 input pixels.
-        # (round half up: at even scales input pixel centres fall exactly between output pixels.)
-        r = np.floor(scale * (i - dy + 0.5)).astype(int)
-        c = np.floor(scale * (j - dx + 0.5)).astype(int)
-        ok = (r >= 0) & (r < out_rows) & (c >= 0) & (c < out_cols)
-        flat = np.broadcast_to(r * out_cols + c, frame.shape)[ok]
-        acc += np.bincount(flat, frame[ok], minlength=acc.size)
-        count += np.bincount(flat, minlength=count.size)
-    fill = cv2.resize(stack[0], (out_cols, out_rows), interpolation=cv2.INTER_CUBIC).ravel()
-    out = np.where(count > 0, acc / np.maximum(count, 1), fill)
-    return out.reshape(out_rows, out_cols).astype(np.float32)
+        # Pixel (i, j) of this frame saw the scene at input coordinate (i - dy, j - dx), i.e. output pixel
+        # floor(scale * (i - dy + 0.5)) = scale * i + floor(scale * (0.5 - dy)): the frame lands on a regular
+        # sub-lattice of the output grid (round half up: at even scales input pixel centres fall exactly between
+        # output pixels).
+        src, dst = [], []
+        for n, d in ((rows, dy), (cols, dx)):
+            c = int(np.floor(scale * (0.5 - d)))
+            i0, i1 = max(0, -(c // scale)), min(n, (scale * n - 1 - c) // scale + 1)
+            src.append(slice(i0, max(i0, i1)))
+            dst.append(slice(scale * i0 + c, scale * max(i0, i1) + c, scale))
+        acc[tuple(dst)] += frame[tuple(src)]
+        count[tuple(dst)] += 1.0
+    fill = cv2.resize(stack[0], (out_cols, out_rows), interpolation=cv2.INTER_CUBIC)
+    return np.where(count > 0, acc / np.maximum(count, 1.0), fill).astype(np.float32)
 
 
 def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.3, data_norm: str = "l1",
@@ -75,13 +74,14 @@ def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.
 
     Minimises over the output image ``x``::
 
-        sum_k || M (D B S_k x - y_k) ||_p  +  lambda_btv * sum_{l,m} alpha^(|l|+|m|) || x - S_x^l S_y^m x ||_1
+        sum_k || D B S_k x - y_k ||_p  +  lambda_btv * sum_{l,m} alpha^(|l|+|m|) || x - S_x^l S_y^m x ||_1
 
     (Farsiu et al. 2004, eq. 22) where ``S_k`` shifts by frame ``k``'s offset, ``B`` is the Gaussian PSF and the
-    pixel's area integration, ``D`` decimates (:mod:`processing.superres.forward`) and ``M`` masks a margin the
-    frames never saw, so the periodic Fourier operator wraps only into unobserved pixels. ``|.|`` is made
-    differentiable (Charbonnier, eps = 1e-3 of the intensity range) and minimised by L-BFGS, started from
-    :func:`shift_and_add`. One frame is allowed: it is the single-frame baseline of the same solver.
+    pixel's area integration, ``D`` decimates (:mod:`processing.superres.forward`). ``D B S_k`` is applied as the
+    separable spatial kernels of :func:`processing.superres.forward.axis_kernels` on an output grid with a margin
+    that holds every observed sample's support, so nothing wraps around. ``|.|`` is made differentiable
+    (Charbonnier, eps = 1e-3 of the intensity range) and minimised by L-BFGS, started from :func:`shift_and_add`.
+    One frame is allowed: it is the single-frame baseline of the same solver.
 
     Parameters
     ----------
@@ -137,52 +137,52 @@ def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.
     span = hi - lo if hi > lo else 1.0
     y = (stack - lo) / span
     k, rows, cols = y.shape
-    m = fold_margin_px(float(np.abs(shifts).max()), psf_sigma_px)
-    prow, pcol = next_fast_len(rows + 2 * m), next_fast_len(cols + 2 * m)
-    y_pad = np.zeros((k, prow, pcol), np.float32)
-    y_pad[:, m:m + rows, m:m + cols] = y
-    mask = np.zeros((prow, pcol), np.float32)
-    mask[m:m + rows, m:m + cols] = 1.0
-    x0 = _shift_and_add(y, shifts, scale)
-    x0 = np.pad(x0, ((m * scale, (prow - rows - m) * scale), (m * scale, (pcol - cols - m) * scale)), mode="edge")
-
-    y_t = torch.from_numpy(y_pad).to(dev)
-    mask_t = torch.from_numpy(mask).to(dev)
-    h_t = transfer_function((prow * scale, pcol * scale), scale, torch.from_numpy(shifts).to(dev), psf_sigma_px)
+    op = _SeparableOperator(shifts, scale, psf_sigma_px, rows, cols, dev)
+    m = op.margin
+    x0 = np.pad(_shift_and_add(y, shifts, scale), m * scale, mode="edge")
     x = torch.from_numpy(x0).to(dev)
+    # Observations in the (row, frame, column) layout of the operator's output.
+    y_t = torch.from_numpy(np.ascontiguousarray(y.transpose(1, 0, 2))).to(dev)
     offsets = [(dr, dc) for dr in range(0, btv_radius + 1) for dc in range(-btv_radius, btv_radius + 1)
                if dr > 0 or dc > 0]
     n_obs = float(k * rows * cols)
     n_out = float(x.numel())
+    eps2 = torch.tensor(_EPS**2, device=dev)
 
-    def robust_and_slope(r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Charbonnier value summed, and its derivative (written over ``r``)."""
-        root = torch.sqrt(r * r + _EPS**2)
-        value = (root - _EPS).sum()
+    def robust_and_slope(r: torch.Tensor, root: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Charbonnier value summed, and its derivative (written over ``r``); ``root`` is scratch space."""
+        torch.addcmul(eps2, r, r, out=root).sqrt_()  # twice as fast as torch.hypot on CPU
+        value = root.sum() - _EPS * r.numel()
         return value, r.div_(root)
 
-    # Value and gradient by hand, frame by frame: autograd would keep (K, rows, cols) complex temporaries of the
-    # output grid alive, several times the memory and twice the time at x4.
+    rows_hr, cols_hr = x.shape
+    # Scratch space for the prior's differences, reused over offsets and evaluations rather than allocating two
+    # output-sized arrays per offset.
+    scratch = x.new_empty((2, rows_hr * cols_hr))
+    r_root = y_t.new_empty(y_t.shape)
+
+    # Value and gradient by hand: autograd would keep every temporary of the output grid alive, several times
+    # the memory and twice the time at x4.
     def objective(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        spectrum = torch.fft.fft2(x)
-        back = torch.zeros_like(spectrum)
-        data = x.new_zeros(())
-        for j in range(k):
-            r = (torch.fft.ifft2(fold_decimate(spectrum * h_t[j], scale)).real - y_t[j]) * mask_t
-            if data_norm == "l1":
-                value, slope = robust_and_slope(r)
-            else:
-                value, slope = 0.5 * (r * r).sum() / _EPS, r / _EPS
-            data = data + value
-            # Adjoint: LR spectrum tiled over the folded bands, times the conjugate transfer (norms cancel).
-            back += torch.fft.fft2(slope * mask_t).repeat(scale, scale) * h_t[j].conj()
-        grad = torch.fft.ifft2(back).real / n_obs
+        r = op.forward(x) - y_t
+        if data_norm == "l1":
+            data, slope = robust_and_slope(r, r_root)
+        else:
+            data, slope = 0.5 * (r * r).sum() / _EPS, r / _EPS
+        grad = op.adjoint(slope)
+        grad /= n_obs
         prior = x.new_zeros(())
+        # Differences over the grid's interior, not a periodic roll: no pair wraps across the border.
         for dr, dc in offsets:
             w = lambda_btv * alpha ** (abs(dr) + abs(dc)) / n_out
-            value, slope = robust_and_slope(x - torch.roll(x, (dr, dc), (0, 1)))
+            near = (slice(dr, rows_hr), slice(max(dc, 0), cols_hr + min(dc, 0)))
+            far = (slice(0, rows_hr - dr), slice(max(-dc, 0), cols_hr + min(-dc, 0)))
+            shape = (rows_hr - dr, cols_hr - abs(dc))
+            diff, root = (buf[:shape[0] * shape[1]].view(shape) for buf in scratch)
+            value, slope = robust_and_slope(torch.sub(x[near], x[far], out=diff), root)
             prior = prior + w * value
-            grad += w * (slope - torch.roll(slope, (-dr, -dc), (0, 1)))
+            grad[near].add_(slope, alpha=w)
+            grad[far].sub_(slope, alpha=w)
         return data / n_obs + prior, grad
 
     if n_iter:
@@ -196,6 +196,57 @@ def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.
             return loss
 
         opt.step(closure)
-    r0, c0 = m * scale, m * scale
-    out = x.detach()[r0:r0 + rows * scale, c0:c0 + cols * scale].cpu().numpy()
+    r0 = m * scale
+    out = x.detach()[r0:r0 + rows * scale, r0:r0 + cols * scale].cpu().numpy()
     return (out * span + lo).astype(np.float32)
+
+
+class _SeparableOperator:
+    """``D B S_k`` of every frame as two strided 1-D passes of short kernels (:func:`forward.axis_kernels`).
+
+    The high-resolution grid carries a margin of ``margin`` input pixels on every side, so each observed sample's
+    kernel lies inside it; only observed samples are computed, so nothing wraps around. This replaced the
+    Fourier form (two complex transforms of the output grid and several complex passes per frame); the whole
+    x4 solve of 4 x 512^2 frames went from 27-31 s to 8-9 s of one core (docs/superres.md).
+    """
+
+    def __init__(self, shifts: np.ndarray, scale: int, psf_sigma_px: float, rows: int, cols: int,
+                 dev: torch.device) -> None:
+        self.scale, self.rows, self.cols = scale, rows, cols
+        (ty0, wy), (tx0, wx) = (axis_kernels(scale, shifts[:, i], psf_sigma_px) for i in (1, 0))
+        # Margin: tap ranges i*scale + t0 ... i*scale + t0 + L - 1 of the first and last samples stay on the grid.
+        self.margin = max(1, *(max(-(t0 // scale), -(-(t0 + w.shape[1]) // scale) - 1)
+                               for t0, w in ((ty0, wy), (tx0, wx))))
+        base = self.margin * scale
+        self.y0, self.x0 = base + ty0, base + tx0
+        self.wy, self.wx = torch.from_numpy(wy).to(dev), torch.from_numpy(wx).to(dev)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(rows, K, cols) predicted frames of the (rows_hr, cols_hr) grid ``x``."""
+        s, rows, cols = self.scale, self.rows, self.cols
+        (k, ly), lx = self.wy.shape, self.wx.shape[1]
+        cols_hr = x.shape[1]
+        x = x.contiguous()
+        # Both passes read overlapping windows in place (as_strided); along rows a batched product with all
+        # frames' kernels at once, along the contiguous axis one product per frame.
+        windows = x.as_strided((rows, ly, cols_hr), (s * cols_hr, cols_hr, 1), x.storage_offset() + self.y0 * cols_hr)
+        by_rows = torch.matmul(self.wy, windows)  # (rows, K, cols_hr)
+        windows = by_rows.as_strided((rows, k, cols, lx), (k * cols_hr, cols_hr, s, 1), self.x0)
+        return torch.matmul(windows, self.wx[:, :, None]).squeeze(-1)
+
+    def adjoint(self, r: torch.Tensor) -> torch.Tensor:
+        """Transpose of :meth:`forward`: (rows, K, cols) residuals onto the high-resolution grid."""
+        s, rows, cols = self.scale, self.rows, self.cols
+        (k, ly), lx = self.wy.shape, self.wx.shape[1]
+        rows_hr, cols_hr = (rows + 2 * self.margin) * s, (cols + 2 * self.margin) * s
+        by_rows = r.new_zeros((rows, k, cols_hr))
+        for t in range(lx):
+            by_rows[:, :, self.x0 + t:self.x0 + t + s * (cols - 1) + 1:s] += self.wx[:, t, None] * r
+        taps = torch.matmul(self.wy.T, by_rows)  # (rows, Ly, cols_hr): tap t of sample i lands on row y0 + i*s + t
+        out = r.new_zeros((rows_hr, cols_hr))
+        # Taps q*s ... q*s + s - 1 of all samples cover consecutive rows: one strided add per block of s taps.
+        for q in range(0, ly, s):
+            n = min(s, ly - q)
+            block = out[self.y0 + q:self.y0 + q + s * rows].view(rows, s, cols_hr)
+            block[:, :n] += taps[:, q:q + n]
+        return out

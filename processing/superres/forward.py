@@ -13,7 +13,8 @@ the one of ``cv2.resize``.
 
 All of ``S_k`` and ``B`` are applied as one transfer function in the Fourier domain, so sub-pixel shifts are exact
 for a band-limited scene; the scene is treated as periodic, so callers keep a margin (see ``fold_margin_px``).
-The same operator generates the training bursts of the network and is the data term of the classical solver.
+The same operator generates the training bursts of the network; its per-axis spatial kernels
+(``axis_kernels``, the inverse transform of the same transfer) are the data term of the classical solver.
 """
 
 from __future__ import annotations
@@ -22,6 +23,19 @@ import math
 
 import numpy as np
 import torch
+
+
+def _axis_transfer(n: int, scale: int, shifts_px: torch.Tensor, psf_sigma_px: float) -> torch.Tensor:
+    """(K, n) complex128 transfer of ``B S_k`` along one axis of ``n`` high-resolution pixels."""
+    dev = shifts_px.device
+    sigma = psf_sigma_px * scale
+    f = torch.fft.fftfreq(n, dtype=torch.float64, device=dev)  # cycles per output pixel
+    otf = torch.exp(-2.0 * math.pi**2 * sigma**2 * f**2)
+    # mean of x[n .. n+scale-1]: the pixel integrates the output pixels it covers, anchored at its corner.
+    m = torch.arange(scale, dtype=torch.float64, device=dev)[:, None]
+    box = torch.exp(2j * math.pi * f[None] * m).mean(0)
+    phase = torch.exp(-2j * math.pi * f[None] * shifts_px.to(torch.float64)[:, None] * scale)
+    return (otf * box)[None] * phase
 
 
 def transfer_function(shape_hr: tuple[int, int], scale: int, shifts_px: torch.Tensor, psf_sigma_px: float,
@@ -45,23 +59,47 @@ def transfer_function(shape_hr: tuple[int, int], scale: int, shifts_px: torch.Te
         (K, rows, cols) complex64 transfer functions for ``torch.fft.fft2`` spectra.
     """
     rows, cols = shape_hr
-    dev = shifts_px.device
-    sigma = psf_sigma_px * scale
-
-    def axis(n: int, shift: torch.Tensor) -> torch.Tensor:
-        # Everything is separable: Gaussian, box and phase ramp factor per axis, so the 2-D transfer is an outer
-        # product (building it directly in 2-D costs more than the solver's iterations at x4).
-        f = torch.fft.fftfreq(n, dtype=torch.float64, device=dev)  # cycles per output pixel
-        otf = torch.exp(-2.0 * math.pi**2 * sigma**2 * f**2)
-        # mean of x[n .. n+scale-1]: the pixel integrates the output pixels it covers, anchored at its corner.
-        m = torch.arange(scale, dtype=torch.float64, device=dev)[:, None]
-        box = torch.exp(2j * math.pi * f[None] * m).mean(0)
-        phase = torch.exp(-2j * math.pi * f[None] * shift.to(torch.float64)[:, None] * scale)
-        return (otf * box)[None] * phase
-
-    ty = axis(rows, shifts_px[:, 1]).to(torch.complex64)
-    tx = axis(cols, shifts_px[:, 0]).to(torch.complex64)
+    # Gaussian, box and phase ramp are separable, so the 2-D transfer is an outer product (building it directly
+    # in 2-D costs more than the solver's iterations at x4).
+    ty = _axis_transfer(rows, scale, shifts_px[:, 1], psf_sigma_px).to(torch.complex64)
+    tx = _axis_transfer(cols, scale, shifts_px[:, 0], psf_sigma_px).to(torch.complex64)
     return ty[:, :, None] * tx[:, None, :]
+
+
+def axis_kernels(scale: int, shifts_px, psf_sigma_px: float, rel_tol: float = 1e-3) -> tuple[int, np.ndarray]:
+    """The operator ``D B S_k`` along one axis as short spatial kernels: ``y_k[i] = sum_t w[k, t] x[i*scale + t0 + t]``.
+
+    The kernels are the inverse transform of the same 1-D transfer as :func:`transfer_function` (on a period long
+    enough to be aperiodic), cut to the taps above ``rel_tol`` of the largest. With a PSF the kernel decays fast
+    (x4, sigma 0.3 px: 13 taps, 3e-5 of its L1 mass left out); without one a sub-pixel shift is a band-limited
+    (sinc-like) interpolation whose tails are cut at ~1e-2 of the mass.
+
+    Parameters
+    ----------
+    scale : int
+        Output pixels per input pixel.
+    shifts_px : array_like
+        (K,) offsets of the frames along this axis, input pixels.
+    psf_sigma_px : float
+        Gaussian PSF sigma in input pixels.
+    rel_tol : float
+        Taps below this fraction of the largest one are dropped (from both ends).
+
+    Returns
+    -------
+    t0 : int
+        High-resolution offset of the first tap relative to ``i * scale``.
+    weights : ndarray
+        (K, L) float32 taps, one row per frame, on the common support of all frames.
+    """
+    shifts = torch.as_tensor(np.asarray(shifts_px, dtype=np.float64)).reshape(-1)
+    half = scale * (int(np.ceil(np.abs(shifts.numpy()).max(initial=0.0) + 6 * psf_sigma_px)) + 64)
+    g = torch.fft.ifft(_axis_transfer(2 * half, scale, shifts, psf_sigma_px), dim=-1).real.numpy()
+    # The circular convolution sums x[n - m] g[m]: tap t (x[i*scale + t]) has weight g[-t].
+    t = np.arange(-half + 1, half)
+    w = g[:, (-t) % (2 * half)]
+    keep = np.flatnonzero(np.abs(w).max(axis=0) >= rel_tol * np.abs(w).max())
+    return int(t[keep[0]]), np.ascontiguousarray(w[:, keep[0]:keep[-1] + 1], dtype=np.float32)
 
 
 def fold_decimate(spectrum_hr: torch.Tensor, scale: int) -> torch.Tensor:

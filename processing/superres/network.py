@@ -179,7 +179,9 @@ def network_super_resolve(frames, scale: int, *, weights: str | Path = WEIGHTS_P
     dev = resolve_device(device)
     key = (str(Path(weights).resolve()), str(dev))
     if key not in _CACHE:
-        _CACHE[key] = load_model(weights, dev)
+        # Channels-last lets oneDNN run the 16-channel convolutions of the output grid about twice as fast on CPU,
+        # with the same result to 1e-5 (docs/superres.md, speed).
+        _CACHE[key] = load_model(weights, dev).to(memory_format=torch.channels_last)
     model = _CACHE[key]
     lo, hi = np.percentile(stack[0], [0.5, 99.5])
     span = float(hi - lo) if hi > lo else 1.0
