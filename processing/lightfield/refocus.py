@@ -26,6 +26,7 @@ References
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -239,41 +240,71 @@ def _check_disparities(disparities_px: Any) -> np.ndarray:
     return d
 
 
-# Lanczos lobes of the resampling kernel: 3 (six taps) keeps the EIs' band to < 0.5 % at every phase, where the
-# four-tap cubic convolution loses up to a few per cent at half-pixel phases (docs/lightfield.md).
+# Lanczos lobes of the resampling kernel: with 3 (six taps) a sinusoid of up to 0.2 cycles/px keeps its amplitude
+# to 1e-4 at every phase; the four-tap cubic convolution (Keys) keeps 0.983 of it at 0.15 cycles/px and half-pixel
+# phases, which is more than the whole focus range changes a refocused image (docs/lightfield.md).
 _LOBES = 3
+# The taps are tabulated at this many sub-pixel phases (nearest): 1/8192 px is far below any other error.
+_PHASES = 8192
 
 
-def _lanczos(x: np.ndarray) -> np.ndarray:
-    """Lanczos kernel ``sinc(x) sinc(x / a)`` for ``|x| < a`` (a = _LOBES), 0 outside."""
-    return np.where(np.abs(x) < _LOBES, np.sinc(x) * np.sinc(x / _LOBES), 0.0)
+def _lanczos_table() -> np.ndarray:
+    """(_PHASES, 2 _LOBES) float32: taps at ``k0 + t`` (``k0 = floor(x) - _LOBES + 1``) for ``x - floor(x)`` =
+    phase / _PHASES, normalised to sum 1."""
+    f = (np.arange(_PHASES) + 0.5) / _PHASES
+    x = f[:, None] + (_LOBES - 1) - np.arange(2 * _LOBES)[None, :]
+    w = np.sinc(x) * np.sinc(x / _LOBES)
+    return (w / w.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
-def _sampling_matrices(start: np.ndarray, rate: float, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Matrices that resample each EI along one axis directly onto the output grid.
+_TABLE = _lanczos_table()
 
-    Output index ``j`` of EI ``n`` samples the EI at index ``start[n] - rate * j``; only the ``j`` whose sample lies
-    on the EI are kept, as ``j = first[n] + t``, ``t < count``.
+
+def _plane_layout(centers_px: np.ndarray, pitch_px: float, dk: float, p0: np.ndarray, step: float, size: int):
+    """Where plane ``dk`` samples the EIs: output index ``j`` (along x or y) of EI ``n`` samples it at EI index
+    ``start[n] - rate * j``.
 
     Returns
     -------
-    B, first
-        (N, S, count) float32 with ``(E @ B)[:, t] = sum_k E[:, k] K(k - x_t)`` (Lanczos taps normalised to sum 1,
-        taps off the EI dropped: the aperture is 0 there) and (N,) int64 ``first``.
+    start, rate, first, count
+        (N, 2) float64 ``start``; the ``rate`` (EI pixels per output pixel, the same along x and y); (N, 2) int64
+        ``first``: the first output index whose sample lies on the EI; ``count``: how many output indices from
+        there every EI covers.
+    """
+    start = dk / pitch_px * (centers_px - p0) + size // 2
+    rate = dk * step / pitch_px
+    first = np.ceil(np.minimum(start, start - (size - 1)) / rate if rate > 0 else start / rate).astype(np.int64)
+    return start, rate, first, int(np.floor((size - 1) / abs(rate))) + 1
+
+
+def _sampling_matrices(start: np.ndarray, first: np.ndarray, rate: float, count: int, size: int,
+                       samples_first: bool) -> np.ndarray:
+    """Matrices that resample each EI along one axis at the samples ``t < count`` of :func:`_plane_layout`
+    (``x_t = start - rate * (first + t)``, all in (-1, size - 1]).
+
+    Returns
+    -------
+    ndarray of float32
+        The Lanczos taps ``K(k - x_t)`` of EI index ``k`` for sample ``t`` (taps off the EI dropped: the aperture is
+        0 there): (N, count, S) if ``samples_first`` (``B @ E`` resamples the rows) else (N, S, count) (``E @ B``
+        resamples the columns); a strided view.
     """
     n = len(start)
-    first = np.ceil(np.minimum(start, start - (size - 1)) / rate if rate > 0 else start / rate).astype(np.int64)
-    count = int(np.floor((size - 1) / abs(rate))) + 1
-    x = start[:, None] - rate * (first[:, None] + np.arange(count)[None, :])  # (N, count) EI index sampled
-    k0 = np.floor(x).astype(np.int64) - (_LOBES - 1)
-    taps = k0[..., None] + np.arange(2 * _LOBES)  # (N, count, T)
-    w = _lanczos(x[..., None] - taps)
-    w /= w.sum(axis=-1, keepdims=True)
-    on = (taps >= 0) & (taps < size)
-    nn, tt, _ = np.nonzero(on)
-    b = np.zeros((n, size, count), np.float32)
-    b[nn, taps[on], tt] = w[on]
-    return b, first
+    x = start[:, None] - rate * (first[:, None] + np.arange(count)[None, :])
+    fl = np.floor(x)
+    w = _TABLE[np.minimum((x - fl) * _PHASES, _PHASES - 1).astype(np.intp)]  # (N, count, T)
+    # Indices into an EI padded by _LOBES on either side, so that every tap has a place and none collide.
+    k = fl.astype(np.intp)[..., None] + (np.arange(2 * _LOBES) + 1)
+    padded = size + 2 * _LOBES
+    nn = np.arange(n)[:, None, None]
+    tt = np.arange(count)[None, :, None]
+    if samples_first:
+        b = np.zeros((n, count, padded), np.float32)
+        b.reshape(-1)[((nn * count + tt) * padded + k).reshape(-1)] = w.reshape(-1)
+        return b[:, :, _LOBES:_LOBES + size]
+    b = np.zeros((n, padded, count), np.float32)
+    b.reshape(-1)[((nn * padded + k) * count + tt).reshape(-1)] = w.reshape(-1)
+    return b[:, _LOBES:_LOBES + size, :]
 
 
 def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None = None,
@@ -321,8 +352,6 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
         raise ValueError(f"device must be 'auto', 'cpu', 'numpy' or 'cuda', got {device!r}")
     if device == "auto":
         device = "cuda" if _cuda_available() else "numpy"
-    size = eis.images.shape[1]
-    half = size // 2
     pitch = eis.pitch_px
     step = pitch / float(np.abs(d).max()) if step_px is None else float(step_px)
     if not (np.isfinite(step) and step > 0):
@@ -332,7 +361,8 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     p_lo, p_hi = eis.centers_px.min(axis=0) - edge, eis.centers_px.max(axis=0) + edge
     wo, ho = (np.floor((p_hi - p_lo) / step) + 1).astype(np.int64)
     p0 = p_hi - step * np.array([wo - 1, ho - 1], np.float64)
-    values = np.stack([eis.images * eis.aperture, np.broadcast_to(eis.aperture, eis.images.shape)], axis=1)
+    # (N, S rows, 2 channels, S columns): the rows are resampled for both channels in one matrix product.
+    values = np.stack([eis.images * eis.aperture, np.broadcast_to(eis.aperture, eis.images.shape)], axis=2)
     run = _refocus_numpy if device == "numpy" else _refocus_torch
     stack, views = run(values, eis, d, p0, step, (ho, wo), device)
     cell = pitch ** 2 if eis.cell_px2 is None else eis.cell_px2
@@ -341,19 +371,12 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
                           reference_px=eis.reference_px, pitch_px=pitch, full_views=full)
 
 
-def _plane_matrices(eis: ElementalImages, dk: float, p0: np.ndarray, step: float, size: int):
-    """Per-axis sampling matrices and patch origins of plane ``dk``: ((Bx, first_x), (By, first_y))."""
-    start = dk / eis.pitch_px * (eis.centers_px - p0) + size // 2  # EI index at output index 0, (N, 2)
-    rate = dk * step / eis.pitch_px
-    return _sampling_matrices(start[:, 0], rate, size), _sampling_matrices(start[:, 1], rate, size)
-
-
-def _padding(fx: np.ndarray, fy: np.ndarray, cx: int, cy: int, out_shape: tuple[int, int]):
-    """Margins (x, y) and shape (rows, columns) of an accumulator that holds every patch: EIs at the border of
-    the object grid reach beyond it."""
+def _padding(first: np.ndarray, count: int, out_shape: tuple[int, int]):
+    """Margins (x, y) and shape (rows, columns) of an accumulator that holds every (count x count) patch placed at
+    ``first`` (x, y): EIs at the border of the object grid reach beyond it."""
     ho, wo = out_shape
-    px, py = max(0, -int(fx.min())), max(0, -int(fy.min()))
-    return (px, py), (max(ho, int(fy.max()) + cy) + py, max(wo, int(fx.max()) + cx) + px)
+    px, py = (max(0, -int(v)) for v in first.min(axis=0))
+    return (px, py), (max(ho, int(first[:, 1].max()) + count) + py, max(wo, int(first[:, 0].max()) + count) + px)
 
 
 def _cuda_available() -> bool:
@@ -367,21 +390,35 @@ def _cuda_available() -> bool:
 def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
                    out_shape: tuple[int, int], device: str) -> tuple[np.ndarray, np.ndarray]:
     ho, wo = out_shape
-    n, _, size, _ = values.shape
-    flat = values.reshape(n, 2 * size, size)
+    n, size = values.shape[:2]
+    rows = values.reshape(n, size, 2 * size)
     stack = np.zeros((len(d), ho, wo), np.float32)
     views = np.full((ho, wo), np.inf, np.float32)
-    for k, dk in enumerate(d):
-        (bx, fx), (by, fy) = _plane_matrices(eis, dk, p0, step, size)
-        cx, cy = bx.shape[2], by.shape[2]
-        patches = np.matmul(by.transpose(0, 2, 1)[:, None], np.matmul(flat, bx).reshape(n, 2, size, cx))
-        (px, py), (hp, wp) = _padding(fx, fy, cx, cy, out_shape)
-        acc = np.zeros((2, hp, wp), np.float32)
-        for x0, y0, patch in zip(fx + px, fy + py, patches):
-            acc[:, y0:y0 + cy, x0:x0 + cx] += patch
-        num, den = acc[0, py:py + ho, px:px + wo], acc[1, py:py + ho, px:px + wo]
-        np.divide(num, den, out=stack[k], where=den > 1e-3)
-        np.minimum(views, den, out=views)
+
+    def accumulate(part: slice, start, rate, first, count, pad, shape) -> np.ndarray:
+        bx = _sampling_matrices(start[part, 0], first[part, 0], rate, count, size, samples_first=False)
+        by = _sampling_matrices(start[part, 1], first[part, 1], rate, count, size, samples_first=True)
+        m = len(bx)
+        # (N, count rows, 2 channels, count columns): resample the rows of both channels, then the columns.
+        patches = np.matmul(np.matmul(by, rows[part]).reshape(m, 2 * count, size), bx).reshape(m, count, 2, count)
+        acc = np.zeros((shape[0], 2, shape[1]), np.float32)
+        for x0, y0, patch in zip(first[part, 0] + pad[0], first[part, 1] + pad[1], patches):
+            acc[y0:y0 + count, :, x0:x0 + count] += patch
+        return acc
+
+    # The matrix products of many small matrices run on one core each; half of the EIs go to a second core (the
+    # patch sums hold the GIL, the products and the matrix set-up release it).
+    halves = (slice(0, n // 2), slice(n // 2, n))
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        for k, dk in enumerate(d):
+            start, rate, first, count = _plane_layout(eis.centers_px, eis.pitch_px, dk, p0, step, size)
+            (px, py), shape = _padding(first, count, out_shape)
+            other = pool.submit(accumulate, halves[1], start, rate, first, count, (px, py), shape)
+            acc = accumulate(halves[0], start, rate, first, count, (px, py), shape)
+            acc += other.result()
+            num, den = acc[py:py + ho, 0, px:px + wo], acc[py:py + ho, 1, px:px + wo]
+            np.divide(num, den, out=stack[k], where=den > 1e-3)
+            np.minimum(views, den, out=views)
     return stack, np.maximum(views, 0.0)
 
 
@@ -393,22 +430,27 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         raise ValueError("device 'cuda' was asked for, but torch sees no CUDA device")
     dev = torch.device(device)
     ho, wo = out_shape
-    n, _, size, _ = values.shape
-    v = torch.from_numpy(np.ascontiguousarray(values)).to(dev).reshape(n, 2 * size, size)
+    n, size = values.shape[:2]
+    rows = torch.from_numpy(np.ascontiguousarray(values).reshape(n, size, 2 * size)).to(dev)
     stack = torch.zeros((len(d), ho, wo), dtype=torch.float32, device=dev)
     views = torch.full((ho, wo), float("inf"), dtype=torch.float32, device=dev)
+    channel = torch.arange(2, device=dev)[None, None, :, None]
     for k, dk in enumerate(d):
-        (bx, fx), (by, fy) = _plane_matrices(eis, dk, p0, step, size)
-        cx, cy = bx.shape[2], by.shape[2]
-        along_x = torch.bmm(v, torch.from_numpy(bx).to(dev)).reshape(n, 2, size, cx)
-        patches = torch.matmul(torch.from_numpy(by).to(dev).transpose(1, 2)[:, None], along_x)
-        (px, py), (hp, wp) = _padding(fx, fy, cx, cy, out_shape)
-        rows = torch.from_numpy(fy + py).to(dev)[:, None, None] + torch.arange(cy, device=dev)[None, :, None]
-        cols = torch.from_numpy(fx + px).to(dev)[:, None, None] + torch.arange(cx, device=dev)[None, None, :]
-        acc = torch.zeros((2, hp * wp), dtype=torch.float32, device=dev)
-        acc.index_add_(1, (rows * wp + cols).reshape(-1), patches.permute(1, 0, 2, 3).reshape(2, -1))
-        acc = acc.reshape(2, hp, wp)[:, py:py + ho, px:px + wo]
-        ok = acc[1] > 1e-3
-        stack[k] = torch.where(ok, acc[0] / torch.where(ok, acc[1], torch.ones_like(acc[1])), stack[k])
-        views = torch.minimum(views, acc[1])
+        start, rate, first, count = _plane_layout(eis.centers_px, eis.pitch_px, dk, p0, step, size)
+        bx = _sampling_matrices(start[:, 0], first[:, 0], rate, count, size, samples_first=False)
+        by = _sampling_matrices(start[:, 1], first[:, 1], rate, count, size, samples_first=True)
+        tbx = torch.from_numpy(np.ascontiguousarray(bx)).to(dev)
+        tby = torch.from_numpy(np.ascontiguousarray(by)).to(dev)
+        patches = torch.bmm(torch.bmm(tby, rows).reshape(n, 2 * count, size), tbx)  # (N, count * 2, count)
+        (px, py), (hp, wp) = _padding(first, count, out_shape)
+        span = torch.arange(count, device=dev)
+        r = torch.from_numpy(first[:, 1] + py).to(dev)[:, None, None, None] + span[None, :, None, None]
+        c = torch.from_numpy(first[:, 0] + px).to(dev)[:, None, None, None] + span[None, None, None, :]
+        acc = torch.zeros(hp * 2 * wp, dtype=torch.float32, device=dev)
+        acc.index_add_(0, ((r * 2 + channel) * wp + c).reshape(-1), patches.reshape(-1))
+        acc = acc.reshape(hp, 2, wp)[py:py + ho, :, px:px + wo]
+        num, den = acc[:, 0], acc[:, 1]
+        ok = den > 1e-3
+        stack[k] = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), stack[k])
+        views = torch.minimum(views, den)
     return stack.cpu().numpy(), views.clamp(min=0.0).cpu().numpy()
