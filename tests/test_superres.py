@@ -209,3 +209,16 @@ def test_classical_x4_shape_and_gain():
     out = super_resolve(frames, 4, method="classical")
     assert out.shape == (4 * frames.shape[1], 4 * frames.shape[2]) and out.dtype == np.float32
     assert psnr(gt, out, 4) > psnr(gt, super_resolve(frames, 4, method="bicubic"), 4) + 2.0
+
+
+@pytest.mark.parametrize("name", ["camera", "brick"])
+def test_classical_x4_solved_at_x2_keeps_most_of_the_gain(name):
+    """4 frames hold ~2x the samples per axis: the x2 solve, resampled, is within 1 dB of the x4 solve."""
+    frames, gt, shifts = aliased_burst(load_gray(name)[:256, :256], 4)
+    full = psnr(gt, map_super_resolve(frames, shifts, 4), 4)
+    coarse = map_super_resolve(frames, shifts, 4, solve_scale=2)
+    assert coarse.shape == (4 * frames.shape[1], 4 * frames.shape[2]) and coarse.dtype == np.float32
+    assert full - 1.0 < psnr(gt, coarse, 4) < full, (psnr(gt, coarse, 4), full)
+    assert psnr(gt, coarse, 4) > psnr(gt, super_resolve(frames, 4, method="bicubic"), 4) + 2.0
+    with pytest.raises(ValueError, match="solve_scale must be an integer from 2 to scale=4, got 8"):
+        map_super_resolve(frames, shifts, 4, solve_scale=8)

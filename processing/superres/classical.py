@@ -69,7 +69,7 @@ def _shift_and_add(stack: np.ndarray, shifts: np.ndarray, scale: int) -> np.ndar
 
 def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.3, data_norm: str = "l1",
                       lambda_btv: float = 0.05, alpha: float = 0.7, btv_radius: int = 2, n_iter: int = 20,
-                      device: str | torch.device | None = None) -> np.ndarray:
+                      solve_scale: int | None = None, device: str | torch.device | None = None) -> np.ndarray:
     """Robust maximum-a-posteriori super-resolution with an explicit forward model and bilateral TV prior.
 
     Minimises over the output image ``x``::
@@ -104,6 +104,10 @@ def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.
         P, the largest shift of the bilateral TV.
     n_iter : int
         L-BFGS iterations.
+    solve_scale : int, optional
+        Scale the MAP problem is solved at (default ``scale``); below ``scale`` its result is resampled
+        bicubically. Four frames hold about 2x the samples per axis, so solving a x4 output at 2 loses little
+        (measured 0.0-0.6 dB) at a quarter of the unknowns (docs/superres.md).
     device : str or torch.device, optional
         Where to compute; default CUDA when available, else CPU.
 
@@ -131,6 +135,14 @@ def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.
         raise ValueError(f"btv_radius must be a positive integer, got {btv_radius!r}")
     if not (isinstance(n_iter, int) and n_iter >= 0):
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
+    if solve_scale is not None and not (isinstance(solve_scale, int) and 2 <= solve_scale <= scale):
+        raise ValueError(f"solve_scale must be an integer from 2 to scale={scale}, got {solve_scale!r}")
+    if solve_scale is not None and solve_scale < scale:
+        rows, cols = stack.shape[1:]
+        coarse = map_super_resolve(stack, shifts, solve_scale, psf_sigma_px=psf_sigma_px, data_norm=data_norm,
+                                   lambda_btv=lambda_btv, alpha=alpha, btv_radius=btv_radius, n_iter=n_iter,
+                                   device=device)
+        return cv2.resize(coarse, (cols * scale, rows * scale), interpolation=cv2.INTER_CUBIC)
     dev = resolve_device(device)
 
     lo, hi = float(stack.min()), float(stack.max())
