@@ -109,42 +109,85 @@ def test_refocused_plane_is_sharpest_at_the_optics_disparity(white_and_grid, hei
     sharpness = [focus_measure(img[centre], "tenengrad", 1).mean() for img in stack.stack]
     step = planes[1] - planes[0]
     assert planes[int(np.argmax(sharpness))] == pytest.approx(float(OPTICS.disparity_px(height_um)), abs=1.01 * step)
+    # Inside the array every point is seen through all its lenses: views at the full level.
+    assert np.median(stack.views[centre]) == pytest.approx(stack.full_views, rel=0.02)
     if height_um == 0.0:  # the torch implementation computes the same sums
         again = refocus(eis, planes[::4], device="cpu")
         assert np.abs(again.stack - stack.stack[::4]).max() < 1e-4
         assert np.allclose(again.views, refocus(eis, planes[::4], device="numpy").views, atol=1e-4)
 
 
-def test_step_height_after_scale_calibration_on_another_step(white_and_grid):
+def accuracy(depth, surface):
+    """Height errors on the valid points against the simulator's heights, and the coverage."""
+    truth, inside = truth_on_grid(depth, surface)
+    valid = depth.valid & inside
+    return depth.height_um[valid] - truth[valid], valid.sum() / inside.sum()
+
+
+@pytest.mark.parametrize("height_um", [0.0, 100.0])
+def test_flat_plane_heights_are_unbiased(white_and_grid, height_um):
+    # Before the EIs were resampled once on the object grid (and the points lacking views made plane-independent),
+    # these planes measured +10 and +9 um too high with an RMSE of 21 and 13 um (docs/lightfield.md).
+    white, grid = white_and_grid
+    plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=height_um, texture_scale_um=10.0,
+                                  texture_seed=4)
+    depth = depth_from_light_field(correct_frame(frame_of(plane, 4), white=white), grid, geometry_of(OPTICS),
+                                   range_um=(-50.0, 150.0), n_planes=64, device="numpy")
+    err, coverage = accuracy(depth, plane)
+    assert coverage > 0.6
+    assert abs(np.median(err)) < 3.0
+    # Including the outer valid points: where a point lacks part of its views, its neighbours' estimates were
+    # pulled by up to 25 um (docs/lightfield.md).
+    assert np.sqrt(np.mean(err ** 2)) < 8.0
+
+
+def test_step_height_at_design_scale_and_after_calibration(white_and_grid):
     white, grid = white_and_grid
     geometry = geometry_of(OPTICS)
 
     def measure(height_um, seed, geo):
-        # Range: half a step below the base to half a step above the top (the low level's estimate drifts up
-        # when the range reaches much further below it; docs/lightfield.md, open problems).
+        # Range: a step below the base to a step above the top.
         s = surfaces.step(SHAPE, OPTICS.px_um, height_um=height_um, texture_scale_um=10.0, texture_seed=seed)
         frame = correct_frame(frame_of(s, seed), white=white)
-        return s, depth_from_light_field(frame, grid, geo, range_um=(-0.5 * height_um, 1.5 * height_um),
-                                         n_planes=64, device="numpy")
+        return s, depth_from_light_field(frame, grid, geo, range_um=(-height_um, 2.0 * height_um), n_planes=64,
+                                         device="numpy")
 
-    _, reference = measure(100.0, 3, geometry)
+    def step_of(depth, surface, height_um):
+        truth, inside = truth_on_grid(depth, surface)
+        valid = depth.valid & inside
+        top, bottom = valid & (truth > height_um / 2), valid & (truth < height_um / 2)
+        return np.median(depth.height_um[top]) - np.median(depth.height_um[bottom])
+
+    surface, reference = measure(100.0, 3, geometry)
+    # The issue's goal: the step within 2 % (the simulator's optics are the design data: scale 1).
+    assert step_of(reference, surface, 100.0) == pytest.approx(100.0, rel=0.02)
     calibrated = fit_height_scale(reference, geometry, step_um=100.0)
-    assert 0.9 < calibrated.height_scale < 1.1
+    assert calibrated.height_scale == pytest.approx(1.0, abs=0.02)
 
     surface, depth = measure(60.0, 5, calibrated)
-    truth, inside = truth_on_grid(depth, surface)
-    valid = depth.valid & inside
-    assert valid.sum() / inside.sum() > 0.6  # coverage
+    err, coverage = accuracy(depth, surface)
+    assert coverage > 0.6
     # Upright maps on a square grid: x along columns, y along rows, both growing.
     assert np.allclose(np.diff(depth.x_um), depth.px_um) and np.allclose(np.diff(depth.y_um), depth.px_um)
-    top, bottom = valid & (truth > 30.0), valid & (truth < 30.0)
-    step = np.median(depth.height_um[top]) - np.median(depth.height_um[bottom])
-    # The issue's goal is 2 %; this optics reaches 1-8 % depending on texture and range (docs/lightfield.md).
-    assert step == pytest.approx(60.0, rel=0.10)
-    err = depth.height_um[valid] - truth[valid]
-    # Measuring range 120 um: RMSE and median |error| as in docs/lightfield.md.
-    assert np.sqrt(np.mean(err ** 2)) < 25.0
-    assert np.median(np.abs(err)) < 12.0
+    # Measured 0.2-3.2 % over texture seeds and ranges with a calibrated scale (docs/lightfield.md): the 2 % goal
+    # holds in most configurations, not all.
+    assert step_of(depth, surface, 60.0) == pytest.approx(60.0, rel=0.04)
+    # Measuring range 180 um: RMSE and median |error| as in docs/lightfield.md (most of the RMSE is the 20 um wide
+    # transition at the edge).
+    assert np.sqrt(np.mean(err ** 2)) < 10.0
+    assert np.median(np.abs(err)) < 6.0
+
+
+def test_spherical_cap_accuracy(white_and_grid):
+    white, grid = white_and_grid
+    cap = surfaces.spherical_cap(SHAPE, OPTICS.px_um, radius_um=400.0, height_um=100.0, texture_scale_um=10.0,
+                                 texture_seed=8)
+    depth = depth_from_light_field(correct_frame(frame_of(cap, 8), white=white), grid, geometry_of(OPTICS),
+                                   range_um=(-50.0, 150.0), n_planes=64, device="numpy")
+    err, coverage = accuracy(depth, cap)
+    assert coverage > 0.6
+    assert np.sqrt(np.mean(err ** 2)) < 9.0  # 24 um before (docs/lightfield.md)
+    assert np.median(np.abs(err)) < 5.0
 
 
 def test_tilted_plane_scale_fit(white_and_grid):
@@ -155,8 +198,8 @@ def test_tilted_plane_scale_fit(white_and_grid):
     geometry = geometry_of(OPTICS)
     depth = depth_from_light_field(frame, grid, geometry, range_um=(-50.0, 100.0), n_planes=48, device="numpy")
     calibrated = fit_height_scale(depth, geometry, slope=(0.15, 0.0))
-    # Slopes come out 10-40 % off at this optics (docs/lightfield.md, open problems); the design scale is 1.
-    assert 0.7 < calibrated.height_scale < 1.4
+    # The design scale is 1; the slope measures 1.1 % off here (18 % at a slope of 0.05, docs/lightfield.md).
+    assert calibrated.height_scale == pytest.approx(1.0, abs=0.05)
     # With the fitted scale the same measurement shows the known slope: a second fit changes nothing.
     rescaled = dataclasses.replace(depth, height_um=calibrated.height_um(depth.disparity_px).astype(np.float32))
     assert fit_height_scale(rescaled, calibrated, slope=(0.15, 0.0)).height_scale == \
@@ -194,3 +237,5 @@ def test_bad_input():
         refocus(eis, [1.0, 2.0, 3.0], device="tpu")
     with pytest.raises(ValueError, match="step_px"):
         refocus(eis, [1.0, 2.0, 3.0], step_px=0.0)
+    with pytest.raises(ValueError, match="min_view_fraction"):
+        depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_view_fraction=1.5)

@@ -173,6 +173,8 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     Seed 001 (Gao & Cheung 2023), Sect. 2.1 and Fig. 2: refocusing, Sobel focus measure, box aggregation, WTA,
     all-in-focus image, guided-filter refinement; seed 000 Sect. III-D: outlier removal.
     """
+    if not 0.0 <= float(min_view_fraction) <= 1.0:
+        raise ValueError(f"min_view_fraction must be in [0, 1], got {min_view_fraction!r}")
     if disparities_px is None:
         if isinstance(n_planes, bool) or not isinstance(n_planes, (int, np.integer)) or n_planes < 3:
             raise ValueError(f"n_planes must be an integer >= 3, got {n_planes!r}")
@@ -192,8 +194,6 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
             planes = np.linspace(ends[0], ends[1], int(n_planes))
     else:
         planes = np.asarray(disparities_px, np.float64)
-    if not 0.0 <= float(min_view_fraction) <= 1.0:
-        raise ValueError(f"min_view_fraction must be in [0, 1], got {min_view_fraction!r}")
     eis = extract_elemental_images(frame, grid, radius_px=radius_px)
     stack = refocus(eis, planes, step_px=step_px, device=device)
     few = stack.views < max(float(min_views), float(min_view_fraction) * stack.full_views)
