@@ -120,6 +120,24 @@ def test_registration_branch_predicts_offsets():
 
 
 @needs_weights
+def test_large_frames_are_registered_patch_by_patch():
+    """Frames ~8x the 32-px training patches: the registration network, run per patch, still finds the offsets.
+
+    Run on whole 246-px frames it erred by 1-2 px and the output fell 10 dB below bicubic (docs/superres.md).
+    """
+    frames, gt, shifts = aliased_burst(load_gray("brick")[:512, :512], 2)
+    model = load_model()
+    assert model.reg_patch_px == 32
+    with torch.no_grad():
+        theta = model.translations(torch.from_numpy(frames)[None])[0]
+    h, w = frames.shape[1:]
+    err = float(np.sqrt(np.mean((theta.numpy() * np.array([w / 2, h / 2]) - shifts[1:]) ** 2)))
+    assert err < 0.3, err
+    net = psnr(gt, super_resolve(frames, 2, method="network"), 2)
+    assert net > psnr(gt, super_resolve(frames, 2, method="bicubic"), 2) + 1.0
+
+
+@needs_weights
 def test_output_keeps_intensity_scale():
     frames, _, _ = aliased_burst(load_gray("moon")[:128, :128], 2)
     dn = (frames * 3000).astype(np.uint16)

@@ -21,6 +21,7 @@ the frame).
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -33,6 +34,9 @@ from ._checks import check_burst, check_scale, resolve_device
 
 WEIGHTS_PATH = Path(__file__).with_name("weights") / "mfsr_x2.pt"
 REG_SIZE_PX = 64
+# Patches the registration network sees per frame pair at most (evenly spread); the median of their translations
+# is the frame's.
+MAX_REG_PATCHES = 64
 
 
 class ResBlock(nn.Module):
@@ -85,22 +89,46 @@ class MultiFrameSR(nn.Module):
         Residual blocks per branch and in the post-processing (seed 000: 2).
     trained_scale : int
         The scale the weights were trained at (recorded in the checkpoint).
+    reg_patch_px : int, optional
+        Side of the training patches (recorded in the checkpoint): frames larger than that are registered patch
+        by patch at this size, see :meth:`translations`. None: whole frames, as in training.
     """
 
-    def __init__(self, channels: int = 24, n_blocks: int = 2, trained_scale: int = 2) -> None:
+    def __init__(self, channels: int = 24, n_blocks: int = 2, trained_scale: int = 2,
+                 reg_patch_px: int | None = None) -> None:
         super().__init__()
         self.channels, self.n_blocks, self.trained_scale = channels, n_blocks, trained_scale
+        self.reg_patch_px = reg_patch_px
         self.registration = RegistrationNet()
         self.single = _branch(1, channels, n_blocks)
         self.auxiliary = _branch(1, channels, n_blocks)
         self.post = nn.Sequential(_branch(2 * channels, channels, n_blocks), nn.Conv2d(channels, 1, 3, padding=1))
 
     def translations(self, frames: torch.Tensor) -> torch.Tensor:
-        """(B, K-1, 2) theta of every auxiliary frame of ``frames`` (B, K, h, w)."""
-        b, k = frames.shape[:2]
-        base = frames[:, :1].expand(-1, k - 1, -1, -1).reshape(b * (k - 1), 1, *frames.shape[2:])
-        aux = frames[:, 1:].reshape(b * (k - 1), 1, *frames.shape[2:])
-        return self.registration(base, aux).reshape(b, k - 1, 2)
+        """(B, K-1, 2) theta of every auxiliary frame of ``frames`` (B, K, h, w).
+
+        The registration network sees its input resized to 64x64, so it learns the pixel scale of the training
+        patches: on whole frames 3-8x larger its error grew to 0.5-2 px and the output fell below bicubic
+        (docs/superres.md). With ``reg_patch_px`` set, a larger frame is cut into patches of that side (at most
+        ``MAX_REG_PATCHES``, evenly spread), each registered as in training, and the median translation in pixels
+        is the frame's.
+        """
+        b, k, h, w = frames.shape
+        ph, pw = (h, w) if self.reg_patch_px is None else (min(h, self.reg_patch_px), min(w, self.reg_patch_px))
+        nh, nw = h // ph, w // pw
+        stride = max(1, math.ceil(math.sqrt(nh * nw / MAX_REG_PATCHES)))
+        r0, c0 = (h - nh * ph) // 2, (w - nw * pw) // 2
+        patches = frames[:, :, r0:r0 + nh * ph, c0:c0 + nw * pw].reshape(b, k, nh, ph, nw, pw)
+        patches = patches[:, :, ::stride, :, ::stride].permute(0, 2, 4, 1, 3, 5).reshape(-1, k, ph, pw)
+        n = patches.shape[0] // b
+        base = patches[:, :1].expand(-1, k - 1, -1, -1).reshape(-1, 1, ph, pw)
+        aux = patches[:, 1:].reshape(-1, 1, ph, pw)
+        theta = self.registration(base, aux).reshape(b, n, k - 1, 2)
+        if n == 1:
+            return theta[:, 0]
+        # theta is relative to the patch: in pixels theta * side / 2; back to the frame's normalised coordinates.
+        px = theta * torch.tensor([pw / 2, ph / 2], dtype=theta.dtype, device=theta.device)
+        return px.median(dim=1).values * torch.tensor([2 / w, 2 / h], dtype=theta.dtype, device=theta.device)
 
     def forward(self, frames: torch.Tensor, scale: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Super-resolve (B, K, h, w) bursts to (B, 1, h*scale, w*scale); also returns theta (B, K-1, 2)."""
@@ -132,8 +160,9 @@ def load_model(path: str | Path = WEIGHTS_PATH, device: str | torch.device = "cp
     if not path.is_file():
         raise FileNotFoundError(f"no network weights at {path}; train them with bench/train_superres.py")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    patch = ckpt.get("meta", {}).get("patch_lr")
     model = MultiFrameSR(channels=int(ckpt["channels"]), n_blocks=int(ckpt["n_blocks"]),
-                         trained_scale=int(ckpt["scale"]))
+                         trained_scale=int(ckpt["scale"]), reg_patch_px=None if patch is None else int(patch))
     model.load_state_dict(ckpt["state_dict"])
     return model.to(device).eval()
 
