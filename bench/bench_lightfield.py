@@ -37,6 +37,7 @@ from processing.lightfield import (
     correct_frame,
     depth_from_light_field,
     extract_elemental_images,
+    fit_height_scale,
     refocus,
 )
 from processing.sff import shape_from_focus
@@ -147,18 +148,44 @@ def _cuda() -> bool:
     return bool(torch.cuda.is_available())
 
 
+def measure_depth(optics, white, grid, geo, part, range_um, seed=1):
+    """``depth_from_light_field`` of one simulated frame: errors on the valid points against the simulator's
+    heights at each point's lateral position, coverage = valid / all object points of the grid, the step height
+    (difference of the medians above and below half the part's height) and the depth itself."""
+    shape = part.shape
+    raw = SensorModel(bit_depth=12).expose(optics.renderer(part).render(0.0), np.random.default_rng(seed))
+    depth = depth_from_light_field(correct_frame(raw, white=white), grid, geo, range_um=range_um, n_planes=64,
+                                   device="numpy")
+    px, py = depth.x_um / part.px_um, depth.y_um / part.px_um
+    inside = ((px >= 0) & (px <= shape[1] - 1))[None, :] & ((py >= 0) & (py <= shape[0] - 1))[:, None]
+    ix = np.clip(np.rint(px).astype(int), 0, shape[1] - 1)
+    iy = np.clip(np.rint(py).astype(int), 0, shape[0] - 1)
+    truth = part.height_um[iy[:, None], ix[None, :]]
+    valid = depth.valid & inside
+    half = 0.5 * float(part.height_um.max())
+    top, bottom = valid & (truth > half), valid & (truth < half)
+    step = float(np.median(depth.height_um[top]) - np.median(depth.height_um[bottom]))
+    return depth.height_um[valid] - truth[valid], float(valid.sum() / inside.sum()), step, depth
+
+
 def bench_accuracy() -> list[str]:
     shape = (700, 900)
     optics = MlaOptics(image_distance_um=5 * 5600.0)
     white, _ = vignetted_white(optics, shape, vignetting=0.0, bit_depth=12)
     grid = calibrate_grid(white)
     geo = geometry_of(optics)
+
+    def step_part(height_um, seed):
+        return surfaces.step(shape, optics.px_um, height_um=height_um, texture_scale_um=10.0, texture_seed=seed)
+
+    # Scale calibration (fit_height_scale) on a 100 um step, texture 3, range a step beyond either level.
+    *_, reference = measure_depth(optics, white, grid, geo, step_part(100.0, 3), (-100.0, 200.0))
+    calibrated = fit_height_scale(reference, geo, step_um=100.0)
     rows = []
     parts = (
-        ("step 100 um", surfaces.step(shape, optics.px_um, height_um=100.0, texture_scale_um=10.0, texture_seed=3),
-         (-50.0, 150.0)),
-        ("step 100 um, range -100..200", surfaces.step(shape, optics.px_um, height_um=100.0, texture_scale_um=10.0,
-                                                       texture_seed=3), (-100.0, 200.0)),
+        ("step 100 um", step_part(100.0, 3), (-50.0, 150.0)),
+        ("step 100 um", step_part(100.0, 3), (-100.0, 200.0)),
+        ("step 60 um", step_part(60.0, 5), (-30.0, 90.0)),
         ("spherical cap 100 um", surfaces.spherical_cap(shape, optics.px_um, radius_um=400.0, height_um=100.0,
                                                         texture_scale_um=10.0, texture_seed=4), (-50.0, 150.0)),
         ("truncated pyramids 100 um", surfaces.truncated_pyramids(shape, optics.px_um, height_um=100.0,
@@ -166,32 +193,43 @@ def bench_accuracy() -> list[str]:
          (-50.0, 150.0)),
     )
     for label, part, rng_um in parts:
-        raw = SensorModel(bit_depth=12).expose(optics.renderer(part).render(0.0), np.random.default_rng(1))
-        depth = depth_from_light_field(correct_frame(raw, white=white), grid, geo, range_um=rng_um, n_planes=64,
-                                       device="numpy")
-        px, py = depth.x_um / part.px_um, depth.y_um / part.px_um
-        inside = ((px >= 0) & (px <= shape[1] - 1))[None, :] & ((py >= 0) & (py <= shape[0] - 1))[:, None]
-        ix = np.clip(np.rint(px).astype(int), 0, shape[1] - 1)
-        iy = np.clip(np.rint(py).astype(int), 0, shape[0] - 1)
-        truth = part.height_um[iy[:, None], ix[None, :]]
-        valid = depth.valid & inside
-        err = depth.height_um[valid] - truth[valid]
-        rmse = float(np.sqrt(np.mean(err ** 2)))
-        span = rng_um[1] - rng_um[0]
-        step = ""
-        if label.startswith("step"):
-            top, bottom = valid & (truth > 50.0), valid & (truth < 50.0)
-            step = f"{np.median(depth.height_um[top]) - np.median(depth.height_um[bottom]):.1f}"
-        rows.append(f"| {label} | {rng_um[0]:.0f}..{rng_um[1]:.0f} | {rmse:.1f} | {100 * rmse / span:.1f} % | "
-                    f"{np.median(np.abs(err)):.1f} | {100 * valid.sum() / inside.sum():.0f} % | {step} |")
+        cells = []
+        for g in (geo, calibrated):
+            err, coverage, step, _ = measure_depth(optics, white, grid, g, part, rng_um)
+            rmse = float(np.sqrt(np.mean(err ** 2)))
+            cells.append(f"{rmse:.1f} | {100 * rmse / (rng_um[1] - rng_um[0]):.1f} % | {np.median(np.abs(err)):.1f} | "
+                         f"{100 * coverage:.0f} % | " + (f"{step:.1f}" if label.startswith("step") else ""))
+        rows.append(f"| {label} | {rng_um[0]:.0f}..{rng_um[1]:.0f} | {cells[0]} | {cells[1]} |")
+    seeds = (3, 5, 7, 11)
+    spread = []
+    for height, ranges in ((100.0, ((-50.0, 150.0), (-100.0, 200.0))), (60.0, ((-30.0, 90.0), (-50.0, 150.0)))):
+        for rng_um in ranges:
+            cells = []
+            for g in (geo, calibrated):
+                steps = [measure_depth(optics, white, grid, g, step_part(height, s), rng_um, seed=s)[2] for s in seeds]
+                off = 100 * (np.array(steps) / height - 1)
+                cells.append(" ".join(f"{v:.1f}" for v in steps) + f" | {off.min():+.1f}..{off.max():+.1f} % | "
+                             f"{int(np.sum(np.abs(off) <= 2.0))}/{len(steps)}")
+            spread.append(f"| {height:.0f} um | {rng_um[0]:.0f}..{rng_um[1]:.0f} | {cells[0]} | {cells[1]} |")
     return [
         "Depth accuracy on a 700x900 sensor (simulator MLA at a = 5 f, 12-bit noise, texture 10 um, 64 planes, "
-        "design scale `height_scale = 1`, default options): RMSE and median |error| on valid points against the "
-        "simulator's heights at each point's lateral position; coverage = valid / all object points of the grid.",
+        "default options): RMSE and median |error| on valid points against the simulator's heights at each point's "
+        "lateral position; coverage = valid / all object points of the grid (its outer ~20 px are seen by part of "
+        "their lenses only and are invalid). Design scale: `height_scale = 1` (the simulator's optics are the design "
+        f"data); calibrated: `fit_height_scale` on the 100 um step measured over -100..200 um "
+        f"(`height_scale = {calibrated.height_scale:.4f}`), the planes placed with it.",
         "",
-        "| surface | range (um) | RMSE (um) | RMSE / range | median abs error (um) | coverage | step measured (um) |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| surface | range (um) | RMSE (um) | RMSE / range | median abs error (um) | coverage | step measured (um) "
+        "| calibrated: RMSE (um) | RMSE / range | median abs error (um) | coverage | step measured (um) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         *rows,
+        "",
+        f"Step height over texture (and noise) seeds {', '.join(map(str, seeds))} (issue goal: within 2 %):",
+        "",
+        "| step | range (um) | design scale: measured (um) | error | within 2 % | calibrated: measured (um) | error "
+        "| within 2 % |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        *spread,
     ]
 
 
