@@ -34,8 +34,8 @@ from ._checks import check_burst, check_scale, resolve_device
 
 WEIGHTS_PATH = Path(__file__).with_name("weights") / "mfsr_x2.pt"
 REG_SIZE_PX = 64
-# Patches the registration network sees per frame pair at most (evenly spread); the median of their translations
-# is the frame's.
+# About this many patches per frame pair go through the registration network (evenly spread); the median of their
+# translations is the frame's.
 MAX_REG_PATCHES = 64
 
 
@@ -109,17 +109,17 @@ class MultiFrameSR(nn.Module):
 
         The registration network sees its input resized to 64x64, so it learns the pixel scale of the training
         patches: on whole frames 3-8x larger its error grew to 0.5-2 px and the output fell below bicubic
-        (docs/superres.md). With ``reg_patch_px`` set, a larger frame is cut into patches of that side (at most
-        ``MAX_REG_PATCHES``, evenly spread), each registered as in training, and the median translation in pixels
-        is the frame's.
+        (docs/superres.md). With ``reg_patch_px`` set, a larger frame is cut into half-overlapping patches of that
+        side (about ``MAX_REG_PATCHES`` of them, evenly spread), each registered as in training, and the median
+        translation in pixels is the frame's.
         """
         b, k, h, w = frames.shape
         ph, pw = (h, w) if self.reg_patch_px is None else (min(h, self.reg_patch_px), min(w, self.reg_patch_px))
-        nh, nw = h // ph, w // pw
-        stride = max(1, math.ceil(math.sqrt(nh * nw / MAX_REG_PATCHES)))
-        r0, c0 = (h - nh * ph) // 2, (w - nw * pw) // 2
-        patches = frames[:, :, r0:r0 + nh * ph, c0:c0 + nw * pw].reshape(b, k, nh, ph, nw, pw)
-        patches = patches[:, :, ::stride, :, ::stride].permute(0, 2, 4, 1, 3, 5).reshape(-1, k, ph, pw)
+        sh, sw = max(ph // 2, 1), max(pw // 2, 1)  # half-overlapping: small frames still give several patches
+        # Every step-th patch each way keeps about MAX_REG_PATCHES of them.
+        step = max(1, math.ceil(math.sqrt(((h - ph) // sh + 1) * ((w - pw) // sw + 1) / MAX_REG_PATCHES)))
+        patches = frames.unfold(2, ph, sh).unfold(3, pw, sw)[:, :, ::step, ::step]
+        patches = patches.permute(0, 2, 3, 1, 4, 5).reshape(-1, k, ph, pw)
         n = patches.shape[0] // b
         base = patches[:, :1].expand(-1, k - 1, -1, -1).reshape(-1, 1, ph, pw)
         aux = patches[:, 1:].reshape(-1, 1, ph, pw)
