@@ -293,17 +293,17 @@ def _sampling_matrices(start: np.ndarray, first: np.ndarray, rate: float, count:
     x = start[:, None] - rate * (first[:, None] + np.arange(count)[None, :])
     fl = np.floor(x)
     w = _TABLE[np.minimum((x - fl) * _PHASES, _PHASES - 1).astype(np.intp)]  # (N, count, T)
-    # Indices into an EI padded by _LOBES on either side, so that every tap has a place and none collide.
-    k = fl.astype(np.intp)[..., None] + (np.arange(2 * _LOBES) + 1)
+    # Flat indices into EIs padded by _LOBES on either side, so that every tap has a place and none collide: tap t
+    # of sample j sits at padded index floor(x_j) + 1 + t.
     padded = size + 2 * _LOBES
-    nn = np.arange(n)[:, None, None]
-    tt = np.arange(count)[None, :, None]
+    nn, tt, kk = np.arange(n)[:, None], np.arange(count)[None, :], fl.astype(np.intp) + 1
+    taps = np.arange(2 * _LOBES)
     if samples_first:
         b = np.zeros((n, count, padded), np.float32)
-        b.reshape(-1)[((nn * count + tt) * padded + k).reshape(-1)] = w.reshape(-1)
+        b.reshape(-1)[(((nn * count + tt) * padded + kk)[..., None] + taps).reshape(-1)] = w.reshape(-1)
         return b[:, :, _LOBES:_LOBES + size]
     b = np.zeros((n, padded, count), np.float32)
-    b.reshape(-1)[((nn * padded + k) * count + tt).reshape(-1)] = w.reshape(-1)
+    b.reshape(-1)[(((nn * padded + kk) * count + tt)[..., None] + taps * count).reshape(-1)] = w.reshape(-1)
     return b[:, _LOBES:_LOBES + size, :]
 
 
