@@ -201,8 +201,8 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     # where that set ends moves with the plane; aggregated into the windows of the points next to it, this pulled
     # their focus peaks by up to 25 um over the outer 20 pixels. There the stack gets the same image in every
     # plane (the mean over the planes), which adds the same focus to every plane of the neighbours' curves.
-    images = np.where(few[None], stack.stack.mean(axis=0)[None], stack.stack) if few.any() else stack.stack
-    result = shape_from_focus(images, stack.disparity_px, **{**SFF_DEFAULTS, **sff_options})
+    stack.stack[:, few] = stack.stack[:, few].mean(axis=0)
+    result = shape_from_focus(stack.stack, stack.disparity_px, **{**SFF_DEFAULTS, **sff_options})
     disparity = result.depth_um.copy()
     disparity[few] = np.nan
     height = geometry.height_um(disparity, z_um).astype(np.float32)
