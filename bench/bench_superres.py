@@ -66,6 +66,7 @@ def registration_rows(n_bursts: int) -> list[str]:
 
 
 def quality_rows(scale: int, psf_sigma_px: float, have_net: bool) -> tuple[list[str], dict]:
+    """Table rows per held-out image and the mean; the dict maps each method (column) to its mean PSNR/SSIM."""
     rows, sums = [], {}
     for i, (name, image) in enumerate(sources(heldout=True)):
         hr = image[:512, :512]
@@ -78,8 +79,14 @@ def quality_rows(scale: int, psf_sigma_px: float, have_net: bool) -> tuple[list[
             "classical, 1 frame": map_super_resolve(frames[:1], est[:1], scale, psf_sigma_px=psf_sigma_px),
             "classical, 4 frames": map_super_resolve(frames, est, scale, psf_sigma_px=psf_sigma_px),
         }
+        if scale > 2:
+            results["classical, 4 frames, solved at x2 + bicubic"] = map_super_resolve(
+                frames, est, scale, psf_sigma_px=psf_sigma_px, solve_scale=2)
         if have_net:
-            results["network, 4 frames"] = network_super_resolve(frames, scale)
+            results["network, 4 frames" + (" (x2 + bicubic)" if scale > 2 else "")] = network_super_resolve(frames,
+                                                                                                        scale)
+            if scale > 2:
+                results["network, seed's bilinear front"] = network_super_resolve(frames, scale, front="bilinear")
         cells = []
         for method, out in results.items():
             p, s = metrics(gt, out, scale)
@@ -107,20 +114,23 @@ def speed_rows(have_net: bool, repeat: int) -> list[str]:
     hr = cv2.resize(hr, (2048 + 64, 2048 + 64), interpolation=cv2.INTER_CUBIC)
     frames, _ = make_burst(hr, vibration_shifts(7), 4, 0.3, np.random.default_rng(7))
     frames = frames[:, :512, :512]
-    est = register(frames)
     cases = [("bicubic (frame 0, cv2)", lambda: super_resolve(frames, 4, method="bicubic"), max(repeat, 5)),
              ("registration only", lambda: register(frames), repeat),
-             ("classical (registration + MAP, 20 L-BFGS iterations)",
+             ("classical (registration + MAP at x4, 20 L-BFGS iterations)",
               lambda: super_resolve(frames, 4, method="classical"), repeat),
-             ("classical, 5 iterations", lambda: map_super_resolve(frames, est, 4, n_iter=5), repeat)]
+             ("classical, MAP solved at x2 + bicubic (`solve_scale=2`, incl. registration)",
+              lambda: map_super_resolve(frames, register(frames), 4, solve_scale=2), repeat)]
     if have_net:
         network_super_resolve(frames[:, :64, :64], 4)  # load weights, warm up
-        cases.append(("network (seed 000 layout, CPU)", lambda: network_super_resolve(frames, 4), 1))
+        cases += [("network at x2 + bicubic (default `front='cascade'`)", lambda: network_super_resolve(frames, 4),
+                   repeat),
+                  ("network through the seed's bilinear front at x4", lambda: network_super_resolve(
+                      frames, 4, front="bilinear"), 1)]
     rows, base = [], None
     for label, fn, n in cases:
         wall, cpu = timed(fn, n)
         base = base or wall
-        rows.append(f"| {label} | {wall:.3g} | {cpu:.3g} | {wall / base:.0f} |")
+        rows.append(f"| {label} | {wall:.3g} | {cpu:.3g} | {wall / base:.0f} | {'yes' if wall <= 2.0 else 'no'} |")
     return rows
 
 
@@ -157,7 +167,9 @@ def lightfield_rows(have_net: bool, seeds=(5, 6)) -> list[str]:
         frames = {"low-resolution frame 0 (6.9 um px)": (burst[0], white_lr, grid_lr, 6.9),
                   "bicubic x2": (super_resolve(burst, 2, method="bicubic"), white_hr, grid_hr, 3.45),
                   "classical x2 (4 frames)": (super_resolve(burst, 2, method="classical", psf_sigma_px=0.0),
-                                              white_hr, grid_hr, 3.45)}
+                                              white_hr, grid_hr, 3.45),
+                  "classical x2, frame 0 alone (same solver)": (
+                      map_super_resolve(burst[:1], np.zeros((1, 2)), 2, psf_sigma_px=0.0), white_hr, grid_hr, 3.45)}
         if have_net:
             frames["network x2 (4 frames)"] = (super_resolve(burst, 2, method="network"), white_hr, grid_hr, 3.45)
         frames["high-resolution frame (3.45 um px, reference)"] = (sensor.expose(views[0], rng), white_hr, grid_hr,
@@ -212,9 +224,8 @@ def main() -> None:
     for psf, label in ((0.3, "aliasing optics (PSF sigma 0.3 px)"),
                        (round(sim_sigma, 2), f"the simulator's default microscope (PSF sigma {sim_sigma:.2f} px)")):
         for scale in (2, 4):
-            rows, _ = quality_rows(scale, psf, have_net)
-            header = ["bicubic (frame 0)", "classical, 1 frame", "classical, 4 frames"] + (
-                ["network, 4 frames"] if have_net else [])
+            rows, mean = quality_rows(scale, psf, have_net)
+            header = list(mean)
             lines += [
                 f"### x{scale}, {label}: PSNR (dB) / SSIM",
                 "",
@@ -245,15 +256,19 @@ def main() -> None:
         "",
         "### Speed: 4 frames of 512x512 -> x4 (2048x2048)",
         "",
+        "Goal (issue 7): <= 2 s wall for the classical solver and for the network on this CPU. Median of "
+        f"{args.repeat} runs (one for the bilinear front), {args.threads} torch/OpenCV threads; CPU s = process "
+        "time of all threads.",
+        "",
         f"Load average (1 min) when it finished: {load:.1f} on {os.cpu_count()} cores (other jobs share the "
         "machine; wall times scale with it, CPU times much less).",
         "",
-        "| method | wall s (median) | CPU s | wall ratio to bicubic |",
-        "| --- | --- | --- | --- |",
+        "| method | wall s (median) | CPU s | wall ratio to bicubic | wall <= 2 s (goal) |",
+        "| --- | --- | --- | --- | --- |",
         *speed,
         "",
     ]
-    text = "\n".join(lines)
+    text = "\n".join(lines) + "\n"  # a blank line before the next section's heading
     print(text)
     if not args.no_write:
         _write_section(REPO / "docs" / "benchmarks.md", text)
