@@ -68,16 +68,17 @@ def test_forward_model_half_pixel_shift_at_x2_is_one_output_pixel():
     assert np.abs(lr - ref).max() < 1e-5
 
 
-@pytest.mark.parametrize(("scale", "psf_sigma_px"), [(2, 0.3), (4, 0.3), (4, 0.0), (3, 0.6)])
+@pytest.mark.parametrize(("scale", "psf_sigma_px"), [(2, 0.3), (2, 0.6), (3, 0.3), (3, 0.6), (4, 0.3), (4, 0.0)])
 def test_solver_operator_is_the_forward_model_and_its_adjoint(scale, psf_sigma_px):
     """The classical solver's spatial kernels reproduce the Fourier forward model; its adjoint is the transpose."""
-    rng = np.random.default_rng(scale)
+    # These offsets give row kernels whose length is not a multiple of the scale at (2, 0.6), (3, *).
+    rng = np.random.default_rng(2)
     shifts = rng.uniform(-1.5, 1.5, (3, 2))
     shifts[0] = 0.0
     rows, cols = 24, 36
     op = _SeparableOperator(shifts, scale, psf_sigma_px, rows, cols, torch.device("cpu"))
     m = op.margin
-    hr = texture(2, 256)[:(rows + 2 * m) * scale, :(cols + 2 * m) * scale]
+    hr = texture(2, 320)[:(rows + 2 * m) * scale, :(cols + 2 * m) * scale]
     ref = degrade(hr, shifts, scale, psf_sigma_px, margin_px=m)
     got = op.forward(torch.from_numpy(hr)).numpy().transpose(1, 0, 2)
     assert got.shape == ref.shape == (3, rows, cols)

@@ -227,6 +227,8 @@ class _SeparableOperator:
                  dev: torch.device) -> None:
         self.scale, self.rows, self.cols = scale, rows, cols
         (ty0, wy), (tx0, wx) = (axis_kernels(scale, shifts[:, i], psf_sigma_px) for i in (1, 0))
+        # Row taps padded to whole blocks of `scale`: the adjoint adds them block by block.
+        wy = np.pad(wy, ((0, 0), (0, -wy.shape[1] % scale)))
         # Margin: tap ranges i*scale + t0 ... i*scale + t0 + L - 1 of the first and last samples stay on the grid.
         self.margin = max(1, *(max(-(t0 // scale), -(-(t0 + w.shape[1]) // scale) - 1)
                                for t0, w in ((ty0, wy), (tx0, wx))))

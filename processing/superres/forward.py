@@ -71,8 +71,8 @@ def axis_kernels(scale: int, shifts_px, psf_sigma_px: float, rel_tol: float = 1e
 
     The kernels are the inverse transform of the same 1-D transfer as :func:`transfer_function` (on a period long
     enough to be aperiodic), cut to the taps above ``rel_tol`` of the largest. With a PSF the kernel decays fast
-    (x4, sigma 0.3 px: 13 taps, 3e-5 of its L1 mass left out); without one a sub-pixel shift is a band-limited
-    (sinc-like) interpolation whose tails are cut at ~1e-2 of the mass.
+    (x4, sigma 0.3 px: 11-12 taps per frame, <= 2e-4 of its L1 mass left out); without one a sub-pixel shift is a
+    band-limited (sinc-like) interpolation whose tails are cut at ~1e-2 of the mass.
 
     Parameters
     ----------
