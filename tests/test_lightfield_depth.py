@@ -109,8 +109,9 @@ def test_refocused_plane_is_sharpest_at_the_optics_disparity(white_and_grid, hei
     sharpness = [focus_measure(img[centre], "tenengrad", 1).mean() for img in stack.stack]
     step = planes[1] - planes[0]
     assert planes[int(np.argmax(sharpness))] == pytest.approx(float(OPTICS.disparity_px(height_um)), abs=1.01 * step)
-    # Inside the array every point is seen through all its lenses: views at the full level.
-    assert np.median(stack.views[centre]) == pytest.approx(stack.full_views, rel=0.02)
+    # Inside the array every point is seen through all its lenses; the views ripple by a few per cent over a cell.
+    assert stack.views[centre].min() >= 0.99 * stack.full_views
+    assert stack.views[centre].max() <= 1.1 * stack.full_views
     if height_um == 0.0:  # the torch implementation computes the same sums
         again = refocus(eis, planes[::4], device="cpu")
         assert np.abs(again.stack - stack.stack[::4]).max() < 1e-4

@@ -126,7 +126,7 @@ class LightFieldDepth:
 def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometry, *,
                            range_um: tuple[float, float] | None = None, n_planes: int = 64,
                            disparities_px: Any = None, z_um: float = 0.0, radius_px: float | None = None,
-                           min_views: float = 2.0, min_view_fraction: float = 0.98, step_px: float | None = None,
+                           min_views: float = 2.0, min_view_fraction: float = 0.99, step_px: float | None = None,
                            device: str = "auto",
                            **sff_options: Any) -> LightFieldDepth:
     """Height map from one light-field frame.

@@ -53,9 +53,6 @@ class ElementalImages:
         (2,) the reference lens centre (the lit lens nearest the mean of the lit centres).
     pitch_px, radius_px
         Lattice pitch and the aperture radius (half-side for a square aperture) in pixels.
-    cell_px2
-        Sensor area per lenslet (``|det basis|``: ``pitch^2`` rectangular, ``pitch^2 sqrt(3) / 2`` hexagonal);
-        None means ``pitch_px ** 2``.
     """
 
     images: np.ndarray
@@ -65,7 +62,6 @@ class ElementalImages:
     reference_px: np.ndarray
     pitch_px: float
     radius_px: float
-    cell_px2: float | None = None
 
 
 def correct_frame(raw: np.ndarray, *, dark: np.ndarray | None = None, white: np.ndarray | None = None,
@@ -173,8 +169,7 @@ def extract_elemental_images(frame: np.ndarray, grid: LensletGrid, *, radius_px:
     mean = centers.mean(axis=0)
     ref = centers[np.argmin(np.hypot(*(centers - mean).T))]
     return ElementalImages(images=images, aperture=mask, centers_px=centers, q=(centers - ref) / pitch,
-                           reference_px=ref, pitch_px=pitch, radius_px=radius,
-                           cell_px2=float(abs(np.linalg.det(grid.basis_px))))
+                           reference_px=ref, pitch_px=pitch, radius_px=radius)
 
 
 @dataclass(frozen=True)
@@ -191,9 +186,8 @@ class RefocusedStack:
     views
         (H, W) float32, the smallest aperture-weighted number of EIs that reached the pixel over all planes.
     full_views
-        The mean of ``views`` for a point with all its lenses around it, ``sum(aperture) (pitch / max|d|)^2 /
-        cell_px2`` (the footprint of an EI on the object grid shrinks as ``1 / |d|``); less means that part of the
-        lenses that should see the point are missing (border of the array, dead lenslets).
+        The smallest ``views`` of a point with all its lenses around it (measured around the reference lens); less
+        means that part of the lenses that should see the point are missing (border of the array, dead lenslets).
     xi_origin_px, step_px
         Pixel ``[i, j]`` is the object point ``xi = xi_origin_px - step_px * (j, i)``, where ``xi = c_ref - M X`` in
         sensor pixels (``X`` the lateral object position, ``M`` the objective's magnification). The EIs are
@@ -365,10 +359,13 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     values = np.stack([eis.images * eis.aperture, np.broadcast_to(eis.aperture, eis.images.shape)], axis=2)
     run = _refocus_numpy if device == "numpy" else _refocus_torch
     stack, views = run(values, eis, d, p0, step, (ho, wo), device)
-    cell = pitch ** 2 if eis.cell_px2 is None else eis.cell_px2
-    full = float(eis.aperture.sum()) * (pitch / float(np.abs(d).max())) ** 2 / cell
+    # A point with all its lenses around it: the views' ripple over a lattice cell is a few per cent, set by the
+    # aperture, the packing and the footprint; its minimum is taken around the reference lens (the lit lens
+    # nearest the middle of the array), over a disc that holds its whole cell.
+    x, y = p0[0] + step * np.arange(wo), p0[1] + step * np.arange(ho)
+    near = np.hypot(x[None, :] - eis.reference_px[0], y[:, None] - eis.reference_px[1]) <= 0.75 * pitch
     return RefocusedStack(stack=stack, disparity_px=d, views=views, xi_origin_px=eis.reference_px - p0, step_px=step,
-                          reference_px=eis.reference_px, pitch_px=pitch, full_views=full)
+                          reference_px=eis.reference_px, pitch_px=pitch, full_views=float(views[near].min()))
 
 
 def _padding(first: np.ndarray, count: int, out_shape: tuple[int, int]):
