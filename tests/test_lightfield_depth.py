@@ -142,6 +142,37 @@ def test_flat_plane_heights_are_unbiased(white_and_grid, height_um):
     assert np.sqrt(np.mean(err ** 2)) < 8.0
 
 
+def test_dead_lenslet_leaves_a_hole_and_no_bias():
+    renderer = OPTICS.renderer(surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, texture="none"))
+    h, w = SHAPE
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    centres = renderer.grid.centres_px
+    lens = centres[np.argmin(np.hypot(centres[:, 0] - w / 2, centres[:, 1] - h / 2))]  # the middle of the array
+    dead = np.hypot(x - lens[0], y - lens[1]) < 0.6 * OPTICS.pitch_px
+    white_image = renderer.white()
+    white_image[dead] *= 0.03
+    white = SensorModel(bit_depth=12).expose(white_image, np.random.default_rng(0))
+    grid = calibrate_grid(white)
+    assert (~grid.lit).sum() == 1
+    plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=50.0, texture_scale_um=10.0,
+                                  texture_seed=3)
+    image = OPTICS.renderer(plane).render(0.0)
+    image[dead] *= 0.03
+    raw = SensorModel(bit_depth=12).expose(image, np.random.default_rng(1))
+    depth = depth_from_light_field(correct_frame(raw, white=white), grid, geometry_of(OPTICS),
+                                   range_um=(-50.0, 150.0), n_planes=64, device="numpy")
+    truth, inside = truth_on_grid(depth, plane)
+    # Object pixels of the map from the dead lenslet's centre (sensor and object pixels share the origin).
+    dist = np.hypot(depth.x_um[None, :] / plane.px_um - lens[0], depth.y_um[:, None] / plane.px_um - lens[1])
+    assert not depth.valid[inside & (dist < 40)].any()  # the points it should have seen: invalid
+    ring = depth.valid & inside & (dist >= 40) & (dist < 120)
+    assert ring.sum() > 0.8 * (inside & (dist >= 40) & (dist < 120)).sum()
+    err = depth.height_um[ring] - truth[ring]
+    assert abs(np.median(err)) < 3.0 and np.sqrt(np.mean(err ** 2)) < 8.0
+    err, coverage = accuracy(depth, plane)
+    assert coverage > 0.6 and np.sqrt(np.mean(err ** 2)) < 9.0
+
+
 def test_step_height_at_design_scale_and_after_calibration(white_and_grid):
     white, grid = white_and_grid
     geometry = geometry_of(OPTICS)

@@ -186,8 +186,8 @@ class RefocusedStack:
     views
         (H, W) float32, the smallest aperture-weighted number of EIs that reached the pixel over all planes.
     full_views
-        The smallest ``views`` of a point with all its lenses around it (measured around the reference lens); less
-        means that part of the lenses that should see the point are missing (border of the array, dead lenslets).
+        The smallest ``views`` of a point with all its lenses around it; less means that part of the lenses that
+        should see the point are missing (border of the array, dead lenslets).
     xi_origin_px, step_px
         Pixel ``[i, j]`` is the object point ``xi = xi_origin_px - step_px * (j, i)``, where ``xi = c_ref - M X`` in
         sensor pixels (``X`` the lateral object position, ``M`` the objective's magnification). The EIs are
@@ -359,13 +359,23 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     values = np.stack([eis.images * eis.aperture, np.broadcast_to(eis.aperture, eis.images.shape)], axis=2)
     run = _refocus_numpy if device == "numpy" else _refocus_torch
     stack, views = run(values, eis, d, p0, step, (ho, wo), device)
-    # A point with all its lenses around it: the views' ripple over a lattice cell is a few per cent, set by the
-    # aperture, the packing and the footprint; its minimum is taken around the reference lens (the lit lens
-    # nearest the middle of the array), over a disc that holds its whole cell.
-    x, y = p0[0] + step * np.arange(wo), p0[1] + step * np.arange(ho)
-    near = np.hypot(x[None, :] - eis.reference_px[0], y[:, None] - eis.reference_px[1]) <= 0.75 * pitch
     return RefocusedStack(stack=stack, disparity_px=d, views=views, xi_origin_px=eis.reference_px - p0, step_px=step,
-                          reference_px=eis.reference_px, pitch_px=pitch, full_views=float(views[near].min()))
+                          reference_px=eis.reference_px, pitch_px=pitch, full_views=_full_views(views, pitch / step))
+
+
+def _full_views(views: np.ndarray, pitch_out: float) -> float:
+    """The smallest views of a point with all its lenses around it.
+
+    The views ripple over a lattice cell by a few per cent (set by the aperture, the packing and the footprint:
+    +-1 % at a = 5 f, +-4 % at a = 4 f). Their minimum over a disc that holds a whole cell (radius 0.75 pitch) is
+    the same in every cell inside the array and lower near its border or a dead lenslet; the 90th percentile of that
+    minimum over the grid is the value inside.
+    """
+    import cv2
+
+    r = max(1, int(round(0.75 * pitch_out)))
+    disc = (np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r).astype(np.uint8)
+    return float(np.percentile(cv2.erode(views, disc, borderType=cv2.BORDER_CONSTANT, borderValue=0.0), 90))
 
 
 def _padding(first: np.ndarray, count: int, out_shape: tuple[int, int]):
