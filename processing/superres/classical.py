@@ -220,7 +220,7 @@ class _SeparableOperator:
     The high-resolution grid carries a margin of ``margin`` input pixels on every side, so each observed sample's
     kernel lies inside it; only observed samples are computed, so nothing wraps around. This replaced the
     Fourier form (two complex transforms of the output grid and several complex passes per frame); the whole
-    x4 solve of 4 x 512^2 frames went from 27-31 s to 8-9 s of one core (docs/superres.md).
+    x4 solve of 4 x 512^2 frames went from 27-31 s to 7-8 s of one core (docs/superres.md).
     """
 
     def __init__(self, shifts: np.ndarray, scale: int, psf_sigma_px: float, rows: int, cols: int,
@@ -259,9 +259,7 @@ class _SeparableOperator:
             by_rows[:, :, self.x0 + t:self.x0 + t + s * (cols - 1) + 1:s].addcmul_(self.wx[:, t, None], r)
         taps = torch.matmul(self.wy.T, by_rows)  # (rows, Ly, cols_hr): tap t of sample i lands on row y0 + i*s + t
         out = r.new_zeros((rows_hr, cols_hr))
-        # Taps q*s ... q*s + s - 1 of all samples cover consecutive rows: one strided add per block of s taps.
+        # Taps q*s ... q*s + s - 1 of all samples cover consecutive rows: one add per block of s taps.
         for q in range(0, ly, s):
-            n = min(s, ly - q)
-            block = out[self.y0 + q:self.y0 + q + s * rows].view(rows, s, cols_hr)
-            block[:, :n] += taps[:, q:q + n]
+            out[self.y0 + q:self.y0 + q + s * rows].view(rows, s, cols_hr).add_(taps[:, q:q + s])
         return out
