@@ -271,3 +271,5 @@ def test_bad_input():
         refocus(eis, [1.0, 2.0, 3.0], step_px=0.0)
     with pytest.raises(ValueError, match="min_view_fraction"):
         depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_view_fraction=1.5)
+    with pytest.raises(ValueError, match="min_view_fraction"):
+        depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_view_fraction="all")

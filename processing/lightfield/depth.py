@@ -173,8 +173,9 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     Seed 001 (Gao & Cheung 2023), Sect. 2.1 and Fig. 2: refocusing, Sobel focus measure, box aggregation, WTA,
     all-in-focus image, guided-filter refinement; seed 000 Sect. III-D: outlier removal.
     """
-    if not 0.0 <= float(min_view_fraction) <= 1.0:
-        raise ValueError(f"min_view_fraction must be in [0, 1], got {min_view_fraction!r}")
+    numeric = isinstance(min_view_fraction, (int, float, np.integer, np.floating))
+    if isinstance(min_view_fraction, bool) or not numeric or not 0.0 <= min_view_fraction <= 1.0:
+        raise ValueError(f"min_view_fraction must be a number in [0, 1], got {min_view_fraction!r}")
     if disparities_px is None:
         if isinstance(n_planes, bool) or not isinstance(n_planes, (int, np.integer)) or n_planes < 3:
             raise ValueError(f"n_planes must be an integer >= 3, got {n_planes!r}")
@@ -211,7 +212,7 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
                            confidence=result.confidence, all_in_focus=result.all_in_focus, x_um=x_um, y_um=y_um,
                            views=stack.views, planes_px=stack.disparity_px, focus=result,
                            options=dict(n_planes=len(planes), z_um=float(z_um), min_views=float(min_views),
-                                        min_view_fraction=float(min_view_fraction),
+                                        min_view_fraction=float(min_view_fraction), full_views=stack.full_views,
                                         radius_px=eis.radius_px, step_px=stack.step_px, **result.options))
 
 
