@@ -221,5 +221,7 @@ def test_classical_x4_solved_at_x2_keeps_most_of_the_gain(name):
     assert coarse.shape == (4 * frames.shape[1], 4 * frames.shape[2]) and coarse.dtype == np.float32
     assert full - 1.0 < psnr(gt, coarse, 4) < full, (psnr(gt, coarse, 4), full)
     assert psnr(gt, coarse, 4) > psnr(gt, super_resolve(frames, 4, method="bicubic"), 4) + 2.0
+    through_entry = super_resolve(frames, 4, method="classical", solve_scale=2)
+    assert np.abs(through_entry - map_super_resolve(frames, register(frames), 4, solve_scale=2)).max() < 1e-6
     with pytest.raises(ValueError, match="solve_scale must be an integer from 2 to scale=4, got 8"):
         map_super_resolve(frames, shifts, 4, solve_scale=8)

@@ -31,7 +31,7 @@ __all__ = ["METHODS", "RegistrationError", "degrade", "map_super_resolve", "netw
 
 
 def super_resolve(frames, scale: int, method: str = "bicubic", *, psf_sigma_px: float = 0.3,
-                  max_shift_px: float | None = None) -> np.ndarray:
+                  max_shift_px: float | None = None, solve_scale: int | None = None) -> np.ndarray:
     """Fuse a burst into one image of ``scale`` times the sampling, in the geometry of frame 0.
 
     Parameters
@@ -47,6 +47,9 @@ def super_resolve(frames, scale: int, method: str = "bicubic", *, psf_sigma_px: 
     max_shift_px : float, optional
         Largest inter-frame offset accepted by the registration of ``"classical"`` (default: a quarter of the
         shorter side).
+    solve_scale : int, optional
+        For ``"classical"``: the scale the MAP problem is solved at, resampled bicubically to ``scale``
+        (:func:`map_super_resolve`; ``2`` is the fast x4 path, docs/superres.md). Default ``scale``.
 
     Returns
     -------
@@ -71,5 +74,6 @@ def super_resolve(frames, scale: int, method: str = "bicubic", *, psf_sigma_px: 
         rows, cols = stack.shape[1:]
         return cv2.resize(stack[0], (cols * scale, rows * scale), interpolation=cv2.INTER_CUBIC)
     if method == "classical":
-        return map_super_resolve(stack, register(stack, max_shift_px=max_shift_px), scale, psf_sigma_px=psf_sigma_px)
+        return map_super_resolve(stack, register(stack, max_shift_px=max_shift_px), scale, psf_sigma_px=psf_sigma_px,
+                                 solve_scale=solve_scale)
     return network_super_resolve(stack, scale)
