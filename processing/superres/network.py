@@ -11,7 +11,9 @@ LeakyReLU except in the registration network. Trained at x2.
 Beyond the trained scale the seed applies the network through its bilinear front at the target scale. Measured
 here (docs/superres.md) that loses to bicubic at x4: the residual blocks learned x2 detail, and at x4 the same
 kernels see half the structure. So the default for larger scales runs the network at x2 and resamples its output
-bicubically (``front="cascade"``); ``front="bilinear"`` is the seed's way, kept to measure it.
+bicubically (``front="cascade"``); ``front="bilinear"`` is the seed's way, kept to measure it. And the
+registration network, trained on 32-px patches, erred by 1-2 px on whole frames many times larger, so larger
+frames are registered patch by patch at the training size (:meth:`MultiFrameSR.translations`).
 
 Choices the seed leaves open, made here: the auxiliary features are averaged over the auxiliary frames (so the
 network takes any number of frames >= 2; seed 000 uses 4); the output adds the up-sampled base frame (a global
