@@ -173,6 +173,27 @@ def test_dead_lenslet_leaves_a_hole_and_no_bias():
     assert coverage > 0.6 and np.sqrt(np.mean(err ** 2)) < 9.0
 
 
+def test_small_trim_radius_keeps_the_map(white_and_grid):
+    # At a trim radius of 0.40 pitch a point with all its lenses gets 1.8 aperture-weighted views: a fixed floor
+    # of 2 views (the former default) invalidated every point without a word.
+    white, grid = white_and_grid
+    plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=50.0, texture_scale_um=10.0,
+                                  texture_seed=4)
+    frame = correct_frame(frame_of(plane, 4), white=white)
+    common = dict(range_um=(-50.0, 150.0), n_planes=32, radius_px=0.40 * grid.pitch_px, device="numpy")
+    depth = depth_from_light_field(frame, grid, geometry_of(OPTICS), **common)
+    assert depth.options["full_views"] < 2.0 and depth.options["min_views"] is None
+    err, coverage = accuracy(depth, plane)
+    assert coverage > 0.6
+    # Fewer views than at the default 0.45 pitch: RMSE 10.3 um here against 7.1 um (docs/lightfield.md).
+    assert abs(np.median(err)) < 4.0 and np.sqrt(np.mean(err ** 2)) < 12.0
+    with pytest.raises(ValueError, match=r"min_views \(2\) exceeds the views of a point with all its lenses"):
+        depth_from_light_field(frame, grid, geometry_of(OPTICS), min_views=2, **common)
+    # A floor below the complete points' views cuts only where views are missing (the border).
+    floored = depth_from_light_field(frame, grid, geometry_of(OPTICS), min_views=1.0, **common)
+    assert floored.valid.sum() == pytest.approx(depth.valid.sum(), rel=0.02)
+
+
 def test_step_height_at_design_scale_and_after_calibration(white_and_grid):
     white, grid = white_and_grid
     geometry = geometry_of(OPTICS)
@@ -273,3 +294,5 @@ def test_bad_input():
         depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_view_fraction=1.5)
     with pytest.raises(ValueError, match="min_view_fraction"):
         depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_view_fraction="all")
+    with pytest.raises(ValueError, match="min_views must be a non-negative number or None"):
+        depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_views=-1.0)

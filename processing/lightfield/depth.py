@@ -126,7 +126,8 @@ class LightFieldDepth:
 def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometry, *,
                            range_um: tuple[float, float] | None = None, n_planes: int = 64,
                            disparities_px: Any = None, z_um: float = 0.0, radius_px: float | None = None,
-                           min_views: float = 2.0, min_view_fraction: float = 0.99, step_px: float | None = None,
+                           min_views: float | None = None, min_view_fraction: float = 0.99,
+                           step_px: float | None = None,
                            device: str = "auto",
                            **sff_options: Any) -> LightFieldDepth:
     """Height map from one light-field frame.
@@ -150,8 +151,12 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
         Stage position (height of the focal plane).
     radius_px : float, optional
         EI trim radius, see :func:`~processing.lightfield.extract_elemental_images`.
-    min_views : float
-        Pixels seen by fewer EIs (aperture-weighted) at some plane are invalid.
+    min_views : float, optional
+        Pixels seen by fewer EIs (aperture-weighted) at some plane are invalid, in addition to
+        ``min_view_fraction``. Default: no absolute floor. The count a point gets depends on the trim radius and
+        the disparity (1.8 views at 0.40 pitch, ~10 at the default 0.45 pitch and a = 5 f), so a fixed count
+        could invalidate every point: a value above
+        :attr:`~processing.lightfield.RefocusedStack.full_views` is a ``ValueError``.
     min_view_fraction : float in [0, 1]
         Pixels whose views fall below this fraction of those of a point with all its lenses around it
         (:attr:`~processing.lightfield.RefocusedStack.full_views`: the border of the lens array, dead lenslets) are
@@ -176,6 +181,9 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     numeric = isinstance(min_view_fraction, (int, float, np.integer, np.floating))
     if isinstance(min_view_fraction, bool) or not numeric or not 0.0 <= min_view_fraction <= 1.0:
         raise ValueError(f"min_view_fraction must be a number in [0, 1], got {min_view_fraction!r}")
+    if min_views is not None and (isinstance(min_views, bool) or not isinstance(
+            min_views, (int, float, np.integer, np.floating)) or not np.isfinite(min_views) or min_views < 0):
+        raise ValueError(f"min_views must be a non-negative number or None, got {min_views!r}")
     if disparities_px is None:
         if isinstance(n_planes, bool) or not isinstance(n_planes, (int, np.integer)) or n_planes < 3:
             raise ValueError(f"n_planes must be an integer >= 3, got {n_planes!r}")
@@ -197,7 +205,13 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
         planes = np.asarray(disparities_px, np.float64)
     eis = extract_elemental_images(frame, grid, radius_px=radius_px)
     stack = refocus(eis, planes, step_px=step_px, device=device)
-    few = stack.views < max(float(min_views), float(min_view_fraction) * stack.full_views)
+    if min_views is not None and float(min_views) > stack.full_views:
+        raise ValueError(f"min_views ({float(min_views):g}) exceeds the views of a point with all its lenses around "
+                         f"it ({stack.full_views:.3g} at radius_px {eis.radius_px:.3g}): every point would be invalid; "
+                         "lower it, or leave it None and let min_view_fraction handle the border")
+    floor = max(0.0 if min_views is None else float(min_views), float(min_view_fraction) * stack.full_views)
+    # Points no EI reaches hold 0 in every plane (a flat focus curve): invalid even when no floor is asked for.
+    few = (stack.views < floor) | (stack.views <= 1e-3)
     # Where a point lacks part of its lenses' views, its refocused images are made of the views on one side, and
     # where that set ends moves with the plane; aggregated into the windows of the points next to it, this pulled
     # their focus peaks by up to 25 um over the outer 20 pixels. There the stack gets the same image in every
@@ -211,7 +225,8 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     return LightFieldDepth(height_um=height, disparity_px=disparity.astype(np.float32),
                            confidence=result.confidence, all_in_focus=result.all_in_focus, x_um=x_um, y_um=y_um,
                            views=stack.views, planes_px=stack.disparity_px, focus=result,
-                           options=dict(n_planes=len(planes), z_um=float(z_um), min_views=float(min_views),
+                           options=dict(n_planes=len(planes), z_um=float(z_um),
+                                        min_views=None if min_views is None else float(min_views),
                                         min_view_fraction=float(min_view_fraction), full_views=stack.full_views,
                                         radius_px=eis.radius_px, step_px=stack.step_px, **result.options))
 
