@@ -11,7 +11,7 @@ from datetime import datetime
 from enum import Enum
 from typing import Annotated, Literal, Union
 
-from pydantic import AfterValidator, Discriminator, Field, Tag, field_validator, model_validator
+from pydantic import AfterValidator, Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
 from api_schemas.common import Model
 
@@ -283,9 +283,24 @@ class BurstSpec(_LightFieldSpec):
                                  "`network` seed 000's network (docs/superres.md).")
     max_shift_px: float | None = Field(None, gt=0, description="Largest inter-frame offset accepted, px; default a "
                                                                "quarter of the shorter side.")
+    solve_scale: int | None = Field(
+        None, ge=2, le=4, description="`classical` only: solve the fusion at this scale and resample bicubically to "
+                                      "`scale` (2 at scale 4: 2.6x faster, -0.02 dB on aliasing optics, -0.6 dB "
+                                      "on blurrier ones; docs/superres.md). Default `scale`.")
+
+    @field_validator("solve_scale")
+    @classmethod
+    def _solve_scale_fits(cls, value: int | None, info: ValidationInfo) -> int | None:
+        method, scale = info.data.get("method"), info.data.get("scale")
+        if value is not None and method != "classical":
+            raise ValueError(f"applies to method 'classical', not {method!r}")
+        if value is not None and scale is not None and value > scale:
+            raise ValueError(f"must not exceed scale ({scale}), got {value}")
+        return value
 
     model_config = {"json_schema_extra": {"examples": [
         {"kind": "burst", "frames": 4, "scale": 2, "method": "classical"},
+        {"kind": "burst", "frames": 4, "scale": 4, "method": "classical", "solve_scale": 2},
     ]}}
 
 

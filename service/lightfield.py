@@ -132,7 +132,8 @@ def burst(frames: np.ndarray, timestamps_ns: list[int], spec: BurstSpec, calibra
     if spread < MIN_USEFUL_SPREAD_PX:
         warn(f"the frames moved by at most {spread:.3f} px against each other: they sample the part at one phase "
              f"and the fusion adds little over one frame (more vibration, or a longer interval_s)")
-    enhanced = super_resolve(frames, spec.scale, spec.method, max_shift_px=spec.max_shift_px)
+    enhanced = super_resolve(frames, spec.scale, spec.method, max_shift_px=spec.max_shift_px,
+                             solve_scale=spec.solve_scale)
     out.mkdir(parents=True, exist_ok=True)
     export.write_tiff(out / "enhanced.tiff", enhanced)
     export.write_png(out / "enhanced.png", enhanced)

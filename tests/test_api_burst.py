@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import tifffile
 
+from processing.superres import super_resolve
 from test_api_support import ServerProcess, write_config
 
 VIBRATION_RMS_PX = 1.0
@@ -91,6 +92,17 @@ def test_burst_bicubic_x4(client):
     assert enhanced.shape == (480, 640)
 
 
+def test_classical_x4_solved_at_x2_is_the_fusion_of_the_raw_frames(client, server):
+    job = run_job(client, {"kind": "burst", "frames": 4, "interval_s": 0.004, "scale": 4, "method": "classical",
+                           "solve_scale": 2})
+    assert job["state"] == "succeeded", job
+    enhanced = tifffile.imread(io.BytesIO(download(client, job, "enhanced.tiff")))
+    raw = server.data_dir / "jobs" / job["id"] / "raw"
+    frames = np.stack([tifffile.imread(raw / f"frame_{k:04d}.tiff") for k in range(4)])
+    expected = super_resolve(frames, 4, "classical", solve_scale=2)
+    assert enhanced.shape == (480, 640) and np.abs(enhanced - expected).max() < 1e-4
+
+
 def test_bad_bursts(client):
     answer = client.post("/api/v1/jobs", json={"kind": "burst", "frames": 1})
     assert answer.status_code == 422
@@ -98,6 +110,11 @@ def test_bad_bursts(client):
     for field, value in (("scale", 5), ("method", "magic"), ("interval_s", -1), ("max_shift_px", 0)):
         answer = client.post("/api/v1/jobs", json={"kind": "burst", field: value})
         assert answer.status_code == 422 and answer.json()["errors"][0]["field"] == field, answer.text
+    answer = client.post("/api/v1/jobs", json={"kind": "burst", "method": "network", "solve_scale": 2})
+    assert answer.status_code == 422
+    assert answer.json()["detail"] == "solve_scale: applies to method 'classical', not 'network'"
+    answer = client.post("/api/v1/jobs", json={"kind": "burst", "scale": 2, "solve_scale": 4})
+    assert answer.status_code == 422 and answer.json()["detail"] == "solve_scale: must not exceed scale (2), got 4"
     # Offsets beyond what the job accepts: the job fails naming the frame, and keeps the raw frames.
     job = run_job(client, {"kind": "burst", "frames": 4, "interval_s": 0.004, "max_shift_px": 0.01})
     assert job["state"] == "failed"
