@@ -210,9 +210,10 @@ def part_cost(args) -> dict:
 def _section() -> str:
     parts = {p.stem: json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
     lines = ["## AFVA (issue 6)", ""]
+    measured = ", ".join(f"{name} {part.get('measured_utc', 'undated')}" for name, part in parts.items())
     lines.append("Command: `.venv/bin/python bench/bench_afva.py {accuracy,lightfield,repeat,cost}` then `--write` "
-                 f"({datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC, {platform.machine()}, "
-                 "this shared 2-core CPU; no GPU was available to this session). Box = the default pipeline "
+                 f"(parts measured, UTC: {measured}; {platform.machine()}, "
+                 "this shared 2-core CPU; no GPU was available to these sessions). Box = the default pipeline "
                  "(Tenengrad, 5x5 box); AFVA = `aggregation=\"afva\"`; both with the same interpolation, confidence "
                  "and refinement. See docs/afva.md.")
     if "accuracy" in parts:
@@ -235,7 +236,8 @@ def _section() -> str:
                   f"pyramids 40 µm high, 100 µm pitch, {lf['epochs']} epochs; errors in planes of {lf['plane_um']:.2f} µm):", "",
                   "| aggregation | RMSE (planes) | coverage | bumpiness |", "| --- | ---: | ---: | ---: |",
                   f"| box | {b['rmse']:.3f} | {b['coverage']:.3f} | {b['bumpiness']:.2f} |",
-                  f"| AFVA | {a['rmse']:.3f} | {a['coverage']:.3f} | {a['bumpiness']:.2f} |"]
+                  f"| AFVA | {a['rmse']:.3f} | {a['coverage']:.3f} | {a['bumpiness']:.2f} |",
+                  "", "nan: no valid point, or none with the neighbours bumpiness needs."]
     if "repeat" in parts:
         rp = parts["repeat"]
         lines += ["", f"Repeatability (seed 001 Fig. 8): {rp['scene']} {'x'.join(map(str, rp['shape']))}, "
@@ -283,6 +285,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     if args.part:
         out = globals()[f"part_{args.part}"](args)
+        out["measured_utc"] = f"{datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M}"
         RESULTS.mkdir(exist_ok=True)
         tmp = RESULTS / f"{args.part}.json.tmp"
         tmp.write_text(json.dumps(out, indent=1))

@@ -8,6 +8,7 @@ from pathlib import Path
 def write_section(path: Path, section: str) -> None:
     """Replace this benchmark's section of the shared file, keeping the others."""
     existing = path.read_text(encoding="utf-8") if path.exists() else "# Benchmarks\n\n"
+    section = section.rstrip("\n") + "\n\n"  # a blank line before the next section's heading, whoever wrote it
     heading = section.split("\n", 1)[0]
     start = existing.find(heading)
     if start < 0:
