@@ -142,6 +142,47 @@ def test_flat_plane_heights_are_unbiased(white_and_grid, height_um):
     assert np.sqrt(np.mean(err ** 2)) < 8.0
 
 
+@pytest.mark.parametrize("height_um", [0.0, 100.0])
+def test_view_variance_cost_on_flat_planes(white_and_grid, height_um):
+    # The same frames as test_flat_plane_heights_are_unbiased: the views' variance measured RMSE 2.1 and 2.6 um
+    # where the focus measure has 4.9 and 5.9 um (docs/lightfield.md).
+    white, grid = white_and_grid
+    plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=height_um, texture_scale_um=10.0,
+                                  texture_seed=4)
+    depth = depth_from_light_field(correct_frame(frame_of(plane, 4), white=white), grid, geometry_of(OPTICS),
+                                   range_um=(-50.0, 150.0), n_planes=64, device="numpy", cost="variance")
+    assert depth.options["cost"] == "variance"
+    err, coverage = accuracy(depth, plane)
+    assert coverage > 0.6
+    assert abs(np.median(err)) < 1.5
+    assert np.sqrt(np.mean(err ** 2)) < 4.0
+
+
+def test_view_variance_is_smallest_at_the_surface(white_and_grid):
+    white, grid = white_and_grid
+    plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=40.0, texture_scale_um=10.0,
+                                  texture_seed=2)
+    eis = extract_elemental_images(correct_frame(frame_of(plane, 2), white=white), grid)
+    planes = OPTICS.disparity_px(np.array([-40.0, 0.0, 30.0, 40.0, 50.0, 80.0, 120.0]))
+    stack = refocus(eis, planes, device="numpy", variance=True)
+    h, w = stack.stack.shape[1:]
+    centre = (slice(h // 2 - 60, h // 2 + 60), slice(w // 2 - 60, w // 2 + 60))
+    spread = np.array([v[centre].mean() for v in stack.variance])
+    assert int(np.argmin(spread)) == 3  # the plane through the surface (40 um)
+    # Measured: +3-7 % at +-10 um, x2 at +-40 um, x5 at +-80 um; the mean Tenengrad of the same planes changes by
+    # 0.02-0.07 %, 0.7 % and 3 % (docs/lightfield.md).
+    assert min(spread[2], spread[4]) > 1.02 * spread[3]
+    assert min(spread[1], spread[5]) > 1.5 * spread[3] and min(spread[0], spread[6]) > 4 * spread[3]
+    # The mean channel is the plain refocus; torch computes the same sums.
+    assert np.abs(stack.stack - refocus(eis, planes, device="numpy").stack).max() < 1e-5
+    again = refocus(eis, planes[::3], device="cpu", variance=True)
+    assert np.abs(again.variance - stack.variance[::3]).max() < 1e-5
+    assert np.abs(again.stack - stack.stack[::3]).max() < 1e-4
+    assert refocus(eis, planes[:3], device="numpy").variance is None
+    with pytest.raises(ValueError, match="variance must be True or False"):
+        refocus(eis, planes, variance="yes")
+
+
 def test_dead_lenslet_leaves_a_hole_and_no_bias():
     renderer = OPTICS.renderer(surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, texture="none"))
     h, w = SHAPE
@@ -294,5 +335,11 @@ def test_bad_input():
         depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_view_fraction=1.5)
     with pytest.raises(ValueError, match="min_view_fraction"):
         depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_view_fraction="all")
+    with pytest.raises(ValueError, match="cost must be one of"):
+        depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), cost="stereo")
+    with pytest.raises(ValueError, match="box window only"):
+        depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), cost="variance", aggregation="afva")
+    with pytest.raises(ValueError, match="cost='variance' has none"):
+        depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), cost="variance", measure="glv")
     with pytest.raises(ValueError, match="min_views must be a non-negative number or None"):
         depth_from_light_field(np.zeros((9, 9)), None, MlaGeometry(), min_views=-1.0)

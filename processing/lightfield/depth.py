@@ -19,15 +19,17 @@ from typing import Any
 
 import numpy as np
 
+from processing._box import box_mean
 from processing.lightfield.grid import LensletGrid
 from processing.lightfield.refocus import extract_elemental_images, refocus
-from processing.sff import FocusResult, shape_from_focus
+from processing.sff import FocusAccumulator, FocusResult, shape_from_focus
 
 # Shape-from-focus settings for refocused stacks. A point is seen by ~10 EIs, so out of focus it is ghosted rather
 # than blurred: the focus curves are broad with a high floor (low "confidence" everywhere, hence no cut on it), the
 # estimates scatter over several planes (hence a wide box and outlier tests in units of many planes, and no
 # discontinuity test, which would take the scatter for jumps).
 SFF_DEFAULTS: dict[str, Any] = dict(window=15, min_confidence=0.0, outlier_steps=8.0, discontinuity_steps=None)
+COSTS = ("focus", "variance")
 
 
 @dataclass(frozen=True)
@@ -128,7 +130,7 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
                            disparities_px: Any = None, z_um: float = 0.0, radius_px: float | None = None,
                            min_views: float | None = None, min_view_fraction: float = 0.99,
                            step_px: float | None = None,
-                           device: str = "auto",
+                           device: str = "auto", cost: str = "focus",
                            **sff_options: Any) -> LightFieldDepth:
     """Height map from one light-field frame.
 
@@ -165,6 +167,13 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
         Object sampling, see :func:`~processing.lightfield.refocus`.
     device : {'auto', 'cpu', 'numpy', 'cuda'}
         Where the refocusing runs.
+    cost : {'focus', 'variance'}
+        What picks each point's plane. ``'focus'`` (seeds 000/001): the focus measure of the refocused images.
+        ``'variance'``: the views' agreement, the aperture-weighted variance of the EI samples behind each
+        refocused pixel ([4]_, the correspondence cue), box-averaged over ``window``; its reciprocal is the score
+        the rest of the pipeline (winner-take-all, interpolation, all-in-focus image, guided filter) sees. At the
+        right plane the views differ by the sensor noise only; a focus measure of their mean changes by < 1 %
+        within +-28 um (docs/lightfield.md). Costs a third more refocusing; box aggregation only.
     **sff_options
         Passed to :func:`processing.sff.shape_from_focus` (``measure``, ``window``, ``refine``, ...), over
         :data:`SFF_DEFAULTS`. The stack's "heights" there are the planes' disparities.
@@ -177,6 +186,10 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     ----------
     Seed 001 (Gao & Cheung 2023), Sect. 2.1 and Fig. 2: refocusing, Sobel focus measure, box aggregation, WTA,
     all-in-focus image, guided-filter refinement; seed 000 Sect. III-D: outlier removal.
+
+    .. [4] M. W. Tao, S. Hadap, J. Malik, R. Ramamoorthi, "Depth from combining defocus and correspondence using
+           light-field cameras", ICCV 2013, Sect. 4.2 (correspondence: variance of the angular samples at each
+           refocus).
     """
     numeric = isinstance(min_view_fraction, (int, float, np.integer, np.floating))
     if isinstance(min_view_fraction, bool) or not numeric or not 0.0 <= min_view_fraction <= 1.0:
@@ -184,6 +197,12 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     if min_views is not None and (isinstance(min_views, bool) or not isinstance(
             min_views, (int, float, np.integer, np.floating)) or not np.isfinite(min_views) or min_views < 0):
         raise ValueError(f"min_views must be a non-negative number or None, got {min_views!r}")
+    if cost not in COSTS:
+        raise ValueError(f"cost must be one of {COSTS}, got {cost!r}")
+    if cost == "variance" and sff_options.get("aggregation", "box") != "box":
+        raise ValueError("cost='variance' aggregates with the box window only (aggregation='box')")
+    if cost == "variance" and "measure" in sff_options:
+        raise ValueError("measure is the focus measure of cost='focus'; cost='variance' has none")
     if disparities_px is None:
         if isinstance(n_planes, bool) or not isinstance(n_planes, (int, np.integer)) or n_planes < 3:
             raise ValueError(f"n_planes must be an integer >= 3, got {n_planes!r}")
@@ -204,7 +223,7 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     else:
         planes = np.asarray(disparities_px, np.float64)
     eis = extract_elemental_images(frame, grid, radius_px=radius_px)
-    stack = refocus(eis, planes, step_px=step_px, device=device)
+    stack = refocus(eis, planes, step_px=step_px, device=device, variance=cost == "variance")
     if min_views is not None and float(min_views) > stack.full_views:
         raise ValueError(f"min_views ({float(min_views):g}) exceeds the views of a point with all its lenses around "
                          f"it ({stack.full_views:.3g} at radius_px {eis.radius_px:.3g}): every point would be invalid; "
@@ -217,7 +236,12 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     # their focus peaks by up to 25 um over the outer 20 pixels. There the stack gets the same image in every
     # plane (the mean over the planes), which adds the same focus to every plane of the neighbours' curves.
     stack.stack[:, few] = stack.stack[:, few].mean(axis=0)
-    result = shape_from_focus(stack.stack, stack.disparity_px, **{**SFF_DEFAULTS, **sff_options})
+    options = {**SFF_DEFAULTS, **sff_options}
+    if cost == "focus":
+        result = shape_from_focus(stack.stack, stack.disparity_px, **options)
+    else:
+        stack.variance[:, few] = stack.variance[:, few].mean(axis=0)
+        result = _view_agreement(stack.stack, stack.variance, stack.disparity_px, options)
     disparity = result.depth_um.copy()
     disparity[few] = np.nan
     height = geometry.height_um(disparity, z_um).astype(np.float32)
@@ -225,10 +249,28 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     return LightFieldDepth(height_um=height, disparity_px=disparity.astype(np.float32),
                            confidence=result.confidence, all_in_focus=result.all_in_focus, x_um=x_um, y_um=y_um,
                            views=stack.views, planes_px=stack.disparity_px, focus=result,
-                           options=dict(n_planes=len(planes), z_um=float(z_um),
+                           options=dict(cost=cost, n_planes=len(planes), z_um=float(z_um),
                                         min_views=None if min_views is None else float(min_views),
                                         min_view_fraction=float(min_view_fraction), full_views=stack.full_views,
                                         radius_px=eis.radius_px, step_px=stack.step_px, **result.options))
+
+
+def _view_agreement(images: np.ndarray, variance: np.ndarray, planes_px: np.ndarray,
+                     options: dict[str, Any]) -> FocusResult:
+    """Shape from focus with ``1 / (box mean of the views' variance)`` as each plane's score.
+
+    The score goes through :class:`processing.sff.FocusAccumulator`'s fold in place of its focus measure, so
+    the peak fit, all-in-focus image, confidence and refinement are the focus path's.
+    """
+    acc = FocusAccumulator(**options)
+    window = acc.options["window"]
+    # Keeps the score finite on noise-free input; far below the variance of 12-bit sensor noise (~1e-5 of the
+    # squared level).
+    eps = np.float32(1e-9 * float(np.mean(images[len(images) // 2])) ** 2 + 1e-30)
+    for k in range(len(planes_px)):
+        score = np.reciprocal(box_mean(variance[k], window) + eps)
+        acc._fold(images[k], float(planes_px[k]), (score, None))
+    return acc.result()
 
 
 def fit_height_scale(depth: LightFieldDepth, geometry: MlaGeometry, *, step_um: float | None = None,

@@ -196,6 +196,10 @@ class RefocusedStack:
         (2,) sensor position ``c_ref`` of the reference lens.
     pitch_px
         Lattice pitch.
+    variance
+        (K, H, W) float32 aperture-weighted variance of the views' samples around ``stack`` (``refocus(...,
+        variance=True)``; else None): near 0 (the sensor noise) where the plane passes through the surface,
+        growing with the views' misregistration off it.
     """
 
     stack: np.ndarray
@@ -206,6 +210,7 @@ class RefocusedStack:
     reference_px: np.ndarray
     pitch_px: float
     full_views: float
+    variance: np.ndarray | None = None
 
     def lateral_um(self, pixel_um: float, magnification: float) -> tuple[np.ndarray, np.ndarray]:
         """(W,) and (H,) object positions X (columns) and Y (rows) in µm, ``(c_ref - xi) * pixel_um / M``.
@@ -302,7 +307,7 @@ def _sampling_matrices(start: np.ndarray, first: np.ndarray, rate: float, count:
 
 
 def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None = None,
-            device: str = "auto") -> RefocusedStack:
+            device: str = "auto", variance: bool = False) -> RefocusedStack:
     """Shift-and-sum refocusing of the EIs into one image per disparity plane, on one object grid.
 
     Parameters
@@ -318,6 +323,9 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     device : {'auto', 'cpu', 'numpy', 'cuda'}
         'numpy' is the NumPy implementation; 'cpu' and 'cuda' run the same sums with torch on that device;
         'auto' takes 'cuda' when torch sees a GPU, else 'numpy'.
+    variance : bool
+        Also sum the squared samples, for the variance across the views (``RefocusedStack.variance``; a third of
+        the resampling work more).
 
     Returns
     -------
@@ -342,6 +350,8 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     [1]_ (computational integral imaging reconstruction), [2]_ Sect. 2.1, [3]_ Sect. III-D.
     """
     d = _check_disparities(disparities_px)
+    if not isinstance(variance, (bool, np.bool_)):
+        raise ValueError(f"variance must be True or False, got {variance!r}")
     if device not in ("auto", "cpu", "numpy", "cuda"):
         raise ValueError(f"device must be 'auto', 'cpu', 'numpy' or 'cuda', got {device!r}")
     if device == "auto":
@@ -355,12 +365,20 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     p_lo, p_hi = eis.centers_px.min(axis=0) - edge, eis.centers_px.max(axis=0) + edge
     wo, ho = (np.floor((p_hi - p_lo) / step) + 1).astype(np.int64)
     p0 = p_hi - step * np.array([wo - 1, ho - 1], np.float64)
-    # (N, S rows, 2 channels, S columns): the rows are resampled for both channels in one matrix product.
-    values = np.stack([eis.images * eis.aperture, np.broadcast_to(eis.aperture, eis.images.shape)], axis=2)
+    # (N, S rows, C channels, S columns): the rows are resampled for all channels in one matrix product. Channels:
+    # weighted samples, [weighted squared samples,] weights (the last).
+    channels = [eis.images * eis.aperture] + ([eis.images ** 2 * eis.aperture] if variance else [])
+    values = np.stack(channels + [np.broadcast_to(eis.aperture, eis.images.shape)], axis=2)
     run = _refocus_numpy if device == "numpy" else _refocus_torch
     stack, views = run(values, eis, d, p0, step, (ho, wo), device)
+    var = None
+    if variance:
+        stack, second = stack[:, 0], stack[:, 1]
+        # E[x^2] - E[x]^2 in float32: cancellation leaves ~1e-7 of the squared level, below the sensor noise.
+        var = np.maximum(second - stack * stack, 0.0, out=second)
     return RefocusedStack(stack=stack, disparity_px=d, views=views, xi_origin_px=eis.reference_px - p0, step_px=step,
-                          reference_px=eis.reference_px, pitch_px=pitch, full_views=_full_views(views, pitch / step))
+                          reference_px=eis.reference_px, pitch_px=pitch, full_views=_full_views(views, pitch / step),
+                          variance=var)
 
 
 def _full_views(views: np.ndarray, pitch_out: float) -> float:
@@ -396,19 +414,20 @@ def _cuda_available() -> bool:
 
 def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
                    out_shape: tuple[int, int], device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Returns the (K, H, W) normalised sums (K, C - 1, H, W with more than one value channel) and the views."""
     ho, wo = out_shape
-    n, size = values.shape[:2]
-    rows = values.reshape(n, size, 2 * size)
-    stack = np.zeros((len(d), ho, wo), np.float32)
+    n, size, nc = values.shape[:3]
+    rows = values.reshape(n, size, nc * size)
+    stack = np.zeros((len(d), nc - 1, ho, wo), np.float32)
     views = np.full((ho, wo), np.inf, np.float32)
 
     def accumulate(part: slice, start, rate, first, count, pad, shape) -> np.ndarray:
         bx = _sampling_matrices(start[part, 0], first[part, 0], rate, count, size, samples_first=False)
         by = _sampling_matrices(start[part, 1], first[part, 1], rate, count, size, samples_first=True)
         m = len(bx)
-        # (N, count rows, 2 channels, count columns): resample the rows of both channels, then the columns.
-        patches = np.matmul(np.matmul(by, rows[part]).reshape(m, 2 * count, size), bx).reshape(m, count, 2, count)
-        acc = np.zeros((shape[0], 2, shape[1]), np.float32)
+        # (N, count rows, C channels, count columns): resample the rows of all channels, then the columns.
+        patches = np.matmul(np.matmul(by, rows[part]).reshape(m, nc * count, size), bx).reshape(m, count, nc, count)
+        acc = np.zeros((shape[0], nc, shape[1]), np.float32)
         for x0, y0, patch in zip(first[part, 0] + pad[0], first[part, 1] + pad[1], patches):
             acc[y0:y0 + count, :, x0:x0 + count] += patch
         return acc
@@ -423,10 +442,10 @@ def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
             other = pool.submit(accumulate, halves[1], start, rate, first, count, (px, py), shape)
             acc = accumulate(halves[0], start, rate, first, count, (px, py), shape)
             acc += other.result()
-            num, den = acc[py:py + ho, 0, px:px + wo], acc[py:py + ho, 1, px:px + wo]
-            np.divide(num, den, out=stack[k], where=den > 1e-3)
+            den = acc[py:py + ho, nc - 1, px:px + wo]
+            np.divide(acc[py:py + ho, :nc - 1, px:px + wo].transpose(1, 0, 2), den, out=stack[k], where=den > 1e-3)
             np.minimum(views, den, out=views)
-    return stack, np.maximum(views, 0.0)
+    return (stack[:, 0] if nc == 2 else stack), np.maximum(views, 0.0)
 
 
 def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
@@ -437,27 +456,28 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         raise ValueError("device 'cuda' was asked for, but torch sees no CUDA device")
     dev = torch.device(device)
     ho, wo = out_shape
-    n, size = values.shape[:2]
-    rows = torch.from_numpy(np.ascontiguousarray(values).reshape(n, size, 2 * size)).to(dev)
-    stack = torch.zeros((len(d), ho, wo), dtype=torch.float32, device=dev)
+    n, size, nc = values.shape[:3]
+    rows = torch.from_numpy(np.ascontiguousarray(values).reshape(n, size, nc * size)).to(dev)
+    stack = torch.zeros((len(d), nc - 1, ho, wo), dtype=torch.float32, device=dev)
     views = torch.full((ho, wo), float("inf"), dtype=torch.float32, device=dev)
-    channel = torch.arange(2, device=dev)[None, None, :, None]
+    channel = torch.arange(nc, device=dev)[None, None, :, None]
     for k, dk in enumerate(d):
         start, rate, first, count = _plane_layout(eis.centers_px, eis.pitch_px, dk, p0, step, size)
         bx = _sampling_matrices(start[:, 0], first[:, 0], rate, count, size, samples_first=False)
         by = _sampling_matrices(start[:, 1], first[:, 1], rate, count, size, samples_first=True)
         tbx = torch.from_numpy(np.ascontiguousarray(bx)).to(dev)
         tby = torch.from_numpy(np.ascontiguousarray(by)).to(dev)
-        patches = torch.bmm(torch.bmm(tby, rows).reshape(n, 2 * count, size), tbx)  # (N, count * 2, count)
+        patches = torch.bmm(torch.bmm(tby, rows).reshape(n, nc * count, size), tbx)  # (N, count * C, count)
         (px, py), (hp, wp) = _padding(first, count, out_shape)
         span = torch.arange(count, device=dev)
         r = torch.from_numpy(first[:, 1] + py).to(dev)[:, None, None, None] + span[None, :, None, None]
         c = torch.from_numpy(first[:, 0] + px).to(dev)[:, None, None, None] + span[None, None, None, :]
-        acc = torch.zeros(hp * 2 * wp, dtype=torch.float32, device=dev)
-        acc.index_add_(0, ((r * 2 + channel) * wp + c).reshape(-1), patches.reshape(-1))
-        acc = acc.reshape(hp, 2, wp)[py:py + ho, :, px:px + wo]
-        num, den = acc[:, 0], acc[:, 1]
+        acc = torch.zeros(hp * nc * wp, dtype=torch.float32, device=dev)
+        acc.index_add_(0, ((r * nc + channel) * wp + c).reshape(-1), patches.reshape(-1))
+        acc = acc.reshape(hp, nc, wp)[py:py + ho, :, px:px + wo]
+        num, den = acc[:, :nc - 1].transpose(0, 1), acc[:, nc - 1]
         ok = den > 1e-3
         stack[k] = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), stack[k])
         views = torch.minimum(views, den)
-    return stack.cpu().numpy(), views.clamp(min=0.0).cpu().numpy()
+    out = stack[:, 0] if nc == 2 else stack
+    return out.cpu().numpy(), views.clamp(min=0.0).cpu().numpy()
