@@ -77,7 +77,12 @@ def test_burst_from_its_form_plots_the_registered_offsets(browser, burst_server)
     assert tabs_shown(driver) == ["zsweep", "process", "reprocess", "burst"]
     start_from_form(driver, burst_server, "burst",
                     {'fieldset[data-for~="burst"] [name="z_um"]': 0, '[name="frames"]': 4, '[name="interval_s"]': 0.004},
-                    {'[name="method"]': "bicubic", '[name="scale"]': "2"})
+                    {'[name="method"]': "bicubic", '[name="scale"]': "2", '[name="solve_scale"]': "2"})
+    solve_message = '#job-form .field-error[data-field="solve_scale"]'
+    until(driver, lambda d: el(d, solve_message).text, what="the solve scale's refusal")
+    assert el(driver, solve_message).text == "applies to method 'classical', not 'bicubic'"
+    choose(driver, '#job-form [name="solve_scale"]', "")
+    el(driver, "#job-form button[type=submit]").click()
     with burst_server.http() as http:
         job = finished_job(driver, http)
         assert job["state"] == "succeeded", job

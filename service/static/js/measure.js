@@ -100,7 +100,10 @@ function numbers(spec, names) {
 function frameSpec(spec) {
   numbers(spec, ["z_um", "frames", "interval_s", "gap_um", "max_shift_px", "n_planes"]);
   if (kind === "calibrate_mla") spec.packing = text("packing");
-  if (kind === "burst") Object.assign(spec, { scale: Number(text("scale")), method: text("method") });
+  if (kind === "burst") {
+    Object.assign(spec, { scale: Number(text("scale")), method: text("method") });
+    if (text("solve_scale")) spec.solve_scale = Number(text("solve_scale"));
+  }
   if (!field("range_um.0").closest("[hidden]")) {
     const range = [numberIfSet("range_um.0"), numberIfSet("range_um.1")];
     // Half a range goes as null, for the API to name what is missing.
