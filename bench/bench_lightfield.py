@@ -32,6 +32,7 @@ from benchdoc import write_section
 from drivers.sim import SensorModel, surfaces
 from drivers.sim.mla import MlaOptics
 from processing.lightfield import (
+    COSTS,
     MlaGeometry,
     calibrate_grid,
     correct_frame,
@@ -123,6 +124,9 @@ def bench_depth_speed(repeats: int) -> list[str]:
                                   max(1, repeats // 2))
         rows.append(f"| refocus, 64 planes -> {stack.stack.shape[1]}x{stack.stack.shape[2]} | "
                     f"{'torch ' + device if device != 'numpy' else 'numpy'} | {t:.3f} | {r:.0f} |")
+    t, _, r = versus_baseline(lambda: refocus(eis, planes, device="numpy", variance=True), baseline,
+                              max(1, repeats // 2))
+    rows.append(f"| refocus with the views' variance (`variance=True`) | numpy | {t:.3f} | {r:.0f} |")
     from processing.lightfield.depth import SFF_DEFAULTS
 
     t_sff, _, r_sff = versus_baseline(lambda: shape_from_focus(stack.stack, planes, **SFF_DEFAULTS), baseline,
@@ -132,6 +136,10 @@ def bench_depth_speed(repeats: int) -> list[str]:
         lambda: depth_from_light_field(frame, grid, geo, disparities_px=planes, device="numpy"), baseline,
         max(1, repeats // 2))
     rows.append(f"| whole `depth_from_light_field` (after `correct_frame`) | numpy | {t_all:.3f} | {r_all:.0f} |")
+    t_var, _, r_var = versus_baseline(
+        lambda: depth_from_light_field(frame, grid, geo, disparities_px=planes, device="numpy", cost="variance"),
+        baseline, max(1, repeats // 2))
+    rows.append(f"| whole `depth_from_light_field(..., cost='variance')` | numpy | {t_var:.3f} | {r_var:.0f} |")
     return [
         "Refocusing + depth of one 2456x2058 frame (pyramids, simulator MLA at a = 5 f) into 64 planes evenly "
         "spaced in disparity over -50..150 um:",
@@ -148,14 +156,14 @@ def _cuda() -> bool:
     return bool(torch.cuda.is_available())
 
 
-def measure_depth(optics, white, grid, geo, part, range_um, seed=1):
+def measure_depth(optics, white, grid, geo, part, range_um, seed=1, **options):
     """``depth_from_light_field`` of one simulated frame: errors on the valid points against the simulator's
     heights at each point's lateral position, coverage = valid / all object points of the grid, the step height
     (difference of the medians above and below half the part's height) and the depth itself."""
     shape = part.shape
     raw = SensorModel(bit_depth=12).expose(optics.renderer(part).render(0.0), np.random.default_rng(seed))
     depth = depth_from_light_field(correct_frame(raw, white=white), grid, geo, range_um=range_um, n_planes=64,
-                                   device="numpy")
+                                   device="numpy", **options)
     px, py = depth.x_um / part.px_um, depth.y_um / part.px_um
     inside = ((px >= 0) & (px <= shape[1] - 1))[None, :] & ((py >= 0) & (py <= shape[0] - 1))[:, None]
     ix = np.clip(np.rint(px).astype(int), 0, shape[1] - 1)
@@ -178,9 +186,12 @@ def bench_accuracy() -> list[str]:
     def step_part(height_um, seed):
         return surfaces.step(shape, optics.px_um, height_um=height_um, texture_scale_um=10.0, texture_seed=seed)
 
-    # Scale calibration (fit_height_scale) on a 100 um step, texture 3, range a step beyond either level.
-    *_, reference = measure_depth(optics, white, grid, geo, step_part(100.0, 3), (-100.0, 200.0))
-    calibrated = fit_height_scale(reference, geo, step_um=100.0)
+    # Scale calibration (fit_height_scale) on a 100 um step, texture 3, range a step beyond either level, with
+    # the cost it calibrates.
+    calibrated = {}
+    for cost in COSTS:
+        *_, reference = measure_depth(optics, white, grid, geo, step_part(100.0, 3), (-100.0, 200.0), cost=cost)
+        calibrated[cost] = fit_height_scale(reference, geo, step_um=100.0)
     rows = []
     parts = (
         ("step 100 um", step_part(100.0, 3), (-50.0, 150.0)),
@@ -192,44 +203,70 @@ def bench_accuracy() -> list[str]:
                                                                   texture_scale_um=10.0, texture_seed=5),
          (-50.0, 150.0)),
     )
-    for label, part, rng_um in parts:
-        cells = []
-        for g in (geo, calibrated):
-            err, coverage, step, _ = measure_depth(optics, white, grid, g, part, rng_um)
-            rmse = float(np.sqrt(np.mean(err ** 2)))
-            cells.append(f"{rmse:.1f} | {100 * rmse / (rng_um[1] - rng_um[0]):.1f} % | {np.median(np.abs(err)):.1f} | "
-                         f"{100 * coverage:.0f} % | " + (f"{step:.1f}" if label.startswith("step") else ""))
-        rows.append(f"| {label} | {rng_um[0]:.0f}..{rng_um[1]:.0f} | {cells[0]} | {cells[1]} |")
+    for cost in COSTS:
+        for label, part, rng_um in parts:
+            cells = []
+            for g in (geo, calibrated[cost]):
+                err, coverage, step, _ = measure_depth(optics, white, grid, g, part, rng_um, cost=cost)
+                rmse = float(np.sqrt(np.mean(err ** 2)))
+                cells.append(f"{rmse:.1f} | {100 * rmse / (rng_um[1] - rng_um[0]):.1f} % | "
+                             f"{np.median(np.abs(err)):.1f} | {100 * coverage:.0f} % | "
+                             + (f"{step:.1f}" if label.startswith("step") else ""))
+            rows.append(f"| {label} | {cost} | {rng_um[0]:.0f}..{rng_um[1]:.0f} | {cells[0]} | {cells[1]} |")
     seeds = (3, 5, 7, 11)
     spread = []
-    for height, ranges in ((100.0, ((-50.0, 150.0), (-100.0, 200.0))), (60.0, ((-30.0, 90.0), (-50.0, 150.0)))):
-        for rng_um in ranges:
-            cells = []
-            for g in (geo, calibrated):
-                steps = [measure_depth(optics, white, grid, g, step_part(height, s), rng_um, seed=s)[2] for s in seeds]
-                off = 100 * (np.array(steps) / height - 1)
-                cells.append(" ".join(f"{v:.1f}" for v in steps) + f" | {off.min():+.1f}..{off.max():+.1f} % | "
-                             f"{int(np.sum(np.abs(off) <= 2.0))}/{len(steps)}")
-            spread.append(f"| {height:.0f} um | {rng_um[0]:.0f}..{rng_um[1]:.0f} | {cells[0]} | {cells[1]} |")
+    for cost in COSTS:
+        for height, ranges in ((100.0, ((-50.0, 150.0), (-100.0, 200.0))), (60.0, ((-30.0, 90.0), (-50.0, 150.0)))):
+            for rng_um in ranges:
+                cells = []
+                for g in (geo, calibrated[cost]):
+                    steps = [measure_depth(optics, white, grid, g, step_part(height, s), rng_um, seed=s, cost=cost)[2]
+                             for s in seeds]
+                    off = 100 * (np.array(steps) / height - 1)
+                    cells.append(" ".join(f"{v:.1f}" for v in steps) + f" | {off.min():+.1f}..{off.max():+.1f} % | "
+                                 f"{int(np.sum(np.abs(off) <= 2.0))}/{len(steps)}")
+                spread.append(f"| {height:.0f} um | {cost} | {rng_um[0]:.0f}..{rng_um[1]:.0f} | {cells[0]} | "
+                              f"{cells[1]} |")
+    tilts = []
+    for slope in (0.05, 0.10, 0.15):
+        plane = surfaces.tilted_plane(shape, optics.px_um, slope_x=slope, offset_um=-30.0, texture_scale_um=10.0,
+                                      texture_seed=6)
+        cells = []
+        for cost in COSTS:
+            err, _, _, depth = measure_depth(optics, white, grid, geo, plane, (-50.0, 100.0), seed=6, cost=cost)
+            fitted = fit_height_scale(depth, geo, slope=(slope, 0.0)).height_scale
+            cells.append(f"{fitted:.3f} | {np.sqrt(np.mean(err ** 2)):.1f}")
+        tilts.append(f"| {slope:.2f} | {slope * shape[1] * optics.px_um:.0f} | {cells[0]} | {cells[1]} |")
     return [
         "Depth accuracy on a 700x900 sensor (simulator MLA at a = 5 f, 12-bit noise, texture 10 um, 64 planes, "
         "default options): RMSE and median |error| on valid points against the simulator's heights at each point's "
         "lateral position; coverage = valid / all object points of the grid (its outer ~20 px are seen by part of "
         "their lenses only and are invalid). Design scale: `height_scale = 1` (the simulator's optics are the design "
-        f"data); calibrated: `fit_height_scale` on the 100 um step measured over -100..200 um "
-        f"(`height_scale = {calibrated.height_scale:.4f}`), the planes placed with it.",
+        "data); calibrated: `fit_height_scale` on the 100 um step measured over -100..200 um with the same cost "
+        f"(`height_scale` {calibrated['focus'].height_scale:.4f} focus, {calibrated['variance'].height_scale:.4f} "
+        "variance), the planes placed with it. Cost: `focus` (the default, the seeds' Tenengrad of the refocused "
+        "images) or `variance` (`cost='variance'`, the views' variance).",
         "",
-        "| surface | range (um) | RMSE (um) | RMSE / range | median abs error (um) | coverage | step measured (um) "
-        "| calibrated: RMSE (um) | RMSE / range | median abs error (um) | coverage | step measured (um) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| surface | cost | range (um) | RMSE (um) | RMSE / range | median abs error (um) | coverage "
+        "| step measured (um) | calibrated: RMSE (um) | RMSE / range | median abs error (um) | coverage "
+        "| step measured (um) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         *rows,
         "",
         f"Step height over texture (and noise) seeds {', '.join(map(str, seeds))} (issue goal: within 2 %):",
         "",
-        "| step | range (um) | design scale: measured (um) | error | within 2 % | calibrated: measured (um) | error "
-        "| within 2 % |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| step | cost | range (um) | design scale: measured (um) | error | within 2 % | calibrated: measured (um) "
+        "| error | within 2 % |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         *spread,
+        "",
+        "Tilted planes (texture seed 6, offset -30 um, range -50..100 um, design scale): the `height_scale` that "
+        "`fit_height_scale(depth, geometry, slope=(s, 0))` fits (1 = the design data, which are exact here) and the "
+        "RMSE:",
+        "",
+        "| slope | height over the field (um) | focus: fitted scale | RMSE (um) | variance: fitted scale | RMSE (um) |",
+        "| --- | --- | --- | --- | --- | --- |",
+        *tilts,
     ]
 
 

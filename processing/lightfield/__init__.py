@@ -2,11 +2,13 @@
 
 Pipeline: :func:`calibrate_grid` on a white image -> :func:`correct_frame` (dark, flat field) ->
 :func:`extract_elemental_images` -> :func:`refocus` (K planes evenly spaced in disparity) ->
-:func:`processing.sff.shape_from_focus` -> height via :class:`MlaGeometry`; :func:`depth_from_light_field` does
-all after the correction, :func:`fit_height_scale` calibrates the height scale on a known step or tilted plane.
+:func:`processing.sff.shape_from_focus` (or the views' variance, ``cost='variance'``) -> height via
+:class:`MlaGeometry`; :func:`depth_from_light_field` does all after the correction, :func:`fit_height_scale`
+calibrates the height scale on a known step or tilted plane.
 """
 
 from processing.lightfield.depth import (
+    COSTS,
     LightFieldDepth,
     MlaGeometry,
     depth_from_light_field,
@@ -22,6 +24,7 @@ from processing.lightfield.refocus import (
 )
 
 __all__ = [
+    "COSTS",
     "PACKINGS",
     "ElementalImages",
     "LensletGrid",
