@@ -144,8 +144,8 @@ def test_flat_plane_heights_are_unbiased(white_and_grid, height_um):
 
 @pytest.mark.parametrize("height_um", [0.0, 100.0])
 def test_view_variance_cost_on_flat_planes(white_and_grid, height_um):
-    # The same frames as test_flat_plane_heights_are_unbiased: the views' variance measured RMSE 2.1 and 2.6 um
-    # where the focus measure has 4.9 and 5.9 um (docs/lightfield.md).
+    # The same frames as test_flat_plane_heights_are_unbiased: the views' variance measured RMSE 1.9 and 1.8 um
+    # (median +0.8, +1.2 um) where the focus measure has 4.9 and 5.9 um (docs/lightfield.md).
     white, grid = white_and_grid
     plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=height_um, texture_scale_um=10.0,
                                   texture_seed=4)
@@ -156,6 +156,22 @@ def test_view_variance_cost_on_flat_planes(white_and_grid, height_um):
     assert coverage > 0.6
     assert abs(np.median(err)) < 1.5
     assert np.sqrt(np.mean(err ** 2)) < 4.0
+
+
+def test_view_variance_unbiased_without_noise(white_and_grid):
+    # The moments are taken of each EI's resampled samples. Resampling the squared EIs instead added the spread of
+    # the samples under the kernel, which changes with each EI's sampling phase and so with the plane: this
+    # noise-free plane measured +5.8 um off with it (+0.3 um now; docs/lightfield.md).
+    _, grid = white_and_grid
+    plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=50.0, texture_scale_um=10.0,
+                                  texture_seed=4)
+    renderer = OPTICS.renderer(plane)
+    frame = correct_frame(renderer.render(0.0), white=renderer.white())
+    depth = depth_from_light_field(frame, grid, geometry_of(OPTICS), range_um=(-50.0, 150.0), n_planes=64,
+                                   device="numpy", cost="variance")
+    err, coverage = accuracy(depth, plane)
+    assert coverage > 0.6
+    assert abs(np.median(err)) < 1.0 and np.sqrt(np.mean(err ** 2)) < 3.0
 
 
 def test_view_variance_is_smallest_at_the_surface(white_and_grid):
@@ -169,10 +185,10 @@ def test_view_variance_is_smallest_at_the_surface(white_and_grid):
     centre = (slice(h // 2 - 60, h // 2 + 60), slice(w // 2 - 60, w // 2 + 60))
     spread = np.array([v[centre].mean() for v in stack.variance])
     assert int(np.argmin(spread)) == 3  # the plane through the surface (40 um)
-    # Measured: +3-7 % at +-10 um, x2 at +-40 um, x5 at +-80 um; the mean Tenengrad of the same planes changes by
-    # 0.02-0.07 %, 0.7 % and 3 % (docs/lightfield.md).
-    assert min(spread[2], spread[4]) > 1.02 * spread[3]
-    assert min(spread[1], spread[5]) > 1.5 * spread[3] and min(spread[0], spread[6]) > 4 * spread[3]
+    # Measured: +8-10 % at +-10 um, x2.5 at +-40 um, x7 at +-80 um; the mean Tenengrad of the same planes changes
+    # by 0.02-0.07 %, 0.7 % and 3 % (docs/lightfield.md).
+    assert min(spread[2], spread[4]) > 1.05 * spread[3]
+    assert min(spread[1], spread[5]) > 2 * spread[3] and min(spread[0], spread[6]) > 5 * spread[3]
     # The mean channel is the plain refocus; torch computes the same sums.
     assert np.abs(stack.stack - refocus(eis, planes, device="numpy").stack).max() < 1e-5
     again = refocus(eis, planes[::3], device="cpu", variance=True)

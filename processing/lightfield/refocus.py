@@ -324,8 +324,8 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
         'numpy' is the NumPy implementation; 'cpu' and 'cuda' run the same sums with torch on that device;
         'auto' takes 'cuda' when torch sees a GPU, else 'numpy'.
     variance : bool
-        Also sum the squared samples, for the variance across the views (``RefocusedStack.variance``; a third of
-        the resampling work more).
+        Also the variance across the views (``RefocusedStack.variance``): one more channel to resample and two more
+        to sum, about half as much time again.
 
     Returns
     -------
@@ -366,16 +366,19 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     wo, ho = (np.floor((p_hi - p_lo) / step) + 1).astype(np.int64)
     p0 = p_hi - step * np.array([wo - 1, ho - 1], np.float64)
     # (N, S rows, C channels, S columns): the rows are resampled for all channels in one matrix product. Channels:
-    # weighted samples, [weighted squared samples,] weights (the last).
-    channels = [eis.images * eis.aperture] + ([eis.images ** 2 * eis.aperture] if variance else [])
+    # weighted samples, [samples,] weights (the last). With the variance, the moments are taken of each EI's
+    # resampled samples (_view_moments).
+    # Resampling the squares instead would add the spread of the samples under the kernel, which depends on each
+    # EI's sampling phase and so on the plane.
+    channels = [eis.images * eis.aperture] + ([eis.images] if variance else [])
     values = np.stack(channels + [np.broadcast_to(eis.aperture, eis.images.shape)], axis=2)
     run = _refocus_numpy if device == "numpy" else _refocus_torch
     stack, views = run(values, eis, d, p0, step, (ho, wo), device)
     var = None
     if variance:
-        stack, second = stack[:, 0], stack[:, 1]
+        stack, first, second = stack[:, 0], stack[:, 1], stack[:, 2]
         # E[x^2] - E[x]^2 in float32: cancellation leaves ~1e-7 of the squared level, below the sensor noise.
-        var = np.maximum(second - stack * stack, 0.0, out=second)
+        var = np.maximum(second - first * first, 0.0, out=second)
     return RefocusedStack(stack=stack, disparity_px=d, views=views, xi_origin_px=eis.reference_px - p0, step_px=step,
                           reference_px=eis.reference_px, pitch_px=pitch, full_views=_full_views(views, pitch / step),
                           variance=var)
@@ -396,6 +399,20 @@ def _full_views(views: np.ndarray, pitch_out: float) -> float:
     return float(np.percentile(cv2.erode(views, disc, borderType=cv2.BORDER_CONSTANT, borderValue=0.0), 90))
 
 
+def _view_moments(patches: Any, out: Any) -> Any:
+    """(N, count, 4, count) contributions ``(L(w E), w' s, w' s^2, w')`` of resampled EIs given as (N, count, 3,
+    count) ``(L(w E), s = L(E), w' = L(w))`` (``L`` the resampling; NumPy or torch arrays), written into ``out``.
+
+    The mean channel stays the plain refocus; the variance's two moments weigh each view's sample by its
+    resampled aperture, so that they belong to one weighted set of samples.
+    """
+    out[:, :, 0] = patches[:, :, 0]
+    out[:, :, 3] = patches[:, :, 2]
+    out[:, :, 1] = patches[:, :, 1] * patches[:, :, 2]
+    out[:, :, 2] = out[:, :, 1] * patches[:, :, 1]
+    return out
+
+
 def _padding(first: np.ndarray, count: int, out_shape: tuple[int, int]):
     """Margins (x, y) and shape (rows, columns) of an accumulator that holds every (count x count) patch placed at
     ``first`` (x, y): EIs at the border of the object grid reach beyond it."""
@@ -414,11 +431,12 @@ def _cuda_available() -> bool:
 
 def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
                    out_shape: tuple[int, int], device: str) -> tuple[np.ndarray, np.ndarray]:
-    """Returns the (K, H, W) normalised sums (K, C - 1, H, W with more than one value channel) and the views."""
+    """Returns the (K, H, W) normalised sums (K, 3, H, W with the variance's moments) and the views."""
     ho, wo = out_shape
     n, size, nc = values.shape[:3]
+    na = 4 if nc == 3 else nc  # summed channels
     rows = values.reshape(n, size, nc * size)
-    stack = np.zeros((len(d), nc - 1, ho, wo), np.float32)
+    stack = np.zeros((len(d), na - 1, ho, wo), np.float32)
     views = np.full((ho, wo), np.inf, np.float32)
 
     def accumulate(part: slice, start, rate, first, count, pad, shape) -> np.ndarray:
@@ -427,7 +445,9 @@ def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         m = len(bx)
         # (N, count rows, C channels, count columns): resample the rows of all channels, then the columns.
         patches = np.matmul(np.matmul(by, rows[part]).reshape(m, nc * count, size), bx).reshape(m, count, nc, count)
-        acc = np.zeros((shape[0], nc, shape[1]), np.float32)
+        if nc == 3:
+            patches = _view_moments(patches, np.empty((m, count, 4, count), np.float32))
+        acc = np.zeros((shape[0], na, shape[1]), np.float32)
         for x0, y0, patch in zip(first[part, 0] + pad[0], first[part, 1] + pad[1], patches):
             acc[y0:y0 + count, :, x0:x0 + count] += patch
         return acc
@@ -442,10 +462,10 @@ def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
             other = pool.submit(accumulate, halves[1], start, rate, first, count, (px, py), shape)
             acc = accumulate(halves[0], start, rate, first, count, (px, py), shape)
             acc += other.result()
-            den = acc[py:py + ho, nc - 1, px:px + wo]
-            np.divide(acc[py:py + ho, :nc - 1, px:px + wo].transpose(1, 0, 2), den, out=stack[k], where=den > 1e-3)
+            den = acc[py:py + ho, na - 1, px:px + wo]
+            np.divide(acc[py:py + ho, :na - 1, px:px + wo].transpose(1, 0, 2), den, out=stack[k], where=den > 1e-3)
             np.minimum(views, den, out=views)
-    return (stack[:, 0] if nc == 2 else stack), np.maximum(views, 0.0)
+    return (stack[:, 0] if na == 2 else stack), np.maximum(views, 0.0)
 
 
 def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
@@ -457,10 +477,11 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
     dev = torch.device(device)
     ho, wo = out_shape
     n, size, nc = values.shape[:3]
+    na = 4 if nc == 3 else nc  # summed channels
     rows = torch.from_numpy(np.ascontiguousarray(values).reshape(n, size, nc * size)).to(dev)
-    stack = torch.zeros((len(d), nc - 1, ho, wo), dtype=torch.float32, device=dev)
+    stack = torch.zeros((len(d), na - 1, ho, wo), dtype=torch.float32, device=dev)
     views = torch.full((ho, wo), float("inf"), dtype=torch.float32, device=dev)
-    channel = torch.arange(nc, device=dev)[None, None, :, None]
+    channel = torch.arange(na, device=dev)[None, None, :, None]
     for k, dk in enumerate(d):
         start, rate, first, count = _plane_layout(eis.centers_px, eis.pitch_px, dk, p0, step, size)
         bx = _sampling_matrices(start[:, 0], first[:, 0], rate, count, size, samples_first=False)
@@ -468,16 +489,19 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         tbx = torch.from_numpy(np.ascontiguousarray(bx)).to(dev)
         tby = torch.from_numpy(np.ascontiguousarray(by)).to(dev)
         patches = torch.bmm(torch.bmm(tby, rows).reshape(n, nc * count, size), tbx)  # (N, count * C, count)
+        if nc == 3:
+            patches = _view_moments(patches.view(n, count, nc, count),
+                                    torch.empty((n, count, 4, count), dtype=torch.float32, device=dev))
         (px, py), (hp, wp) = _padding(first, count, out_shape)
         span = torch.arange(count, device=dev)
         r = torch.from_numpy(first[:, 1] + py).to(dev)[:, None, None, None] + span[None, :, None, None]
         c = torch.from_numpy(first[:, 0] + px).to(dev)[:, None, None, None] + span[None, None, None, :]
-        acc = torch.zeros(hp * nc * wp, dtype=torch.float32, device=dev)
-        acc.index_add_(0, ((r * nc + channel) * wp + c).reshape(-1), patches.reshape(-1))
-        acc = acc.reshape(hp, nc, wp)[py:py + ho, :, px:px + wo]
-        num, den = acc[:, :nc - 1].transpose(0, 1), acc[:, nc - 1]
+        acc = torch.zeros(hp * na * wp, dtype=torch.float32, device=dev)
+        acc.index_add_(0, ((r * na + channel) * wp + c).reshape(-1), patches.reshape(-1))
+        acc = acc.reshape(hp, na, wp)[py:py + ho, :, px:px + wo]
+        num, den = acc[:, :na - 1].transpose(0, 1), acc[:, na - 1]
         ok = den > 1e-3
         stack[k] = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), stack[k])
         views = torch.minimum(views, den)
-    out = stack[:, 0] if nc == 2 else stack
+    out = stack[:, 0] if na == 2 else stack
     return out.cpu().numpy(), views.clamp(min=0.0).cpu().numpy()
