@@ -189,8 +189,12 @@ def test_view_variance_is_smallest_at_the_surface(white_and_grid):
     # by 0.02-0.07 %, 0.7 % and 3 % (docs/lightfield.md).
     assert min(spread[2], spread[4]) > 1.05 * spread[3]
     assert min(spread[1], spread[5]) > 2 * spread[3] and min(spread[0], spread[6]) > 5 * spread[3]
-    # The mean channel is the plain refocus; torch computes the same sums.
-    assert np.abs(stack.stack - refocus(eis, planes, device="numpy").stack).max() < 1e-5
+    # The mean weighs each view's resampled sample by its resampled aperture, the plain refocus resamples the
+    # weighted EI: the same images where a point has all its views (0.1 % of the texture's contrast RMS).
+    plain = refocus(eis, planes, device="numpy")
+    full = plain.views >= 0.99 * plain.full_views
+    assert np.abs(stack.stack - plain.stack)[:, full].max() < 2e-3
+    # torch computes the same sums.
     again = refocus(eis, planes[::3], device="cpu", variance=True)
     assert np.abs(again.variance - stack.variance[::3]).max() < 1e-5
     assert np.abs(again.stack - stack.stack[::3]).max() < 1e-4

@@ -324,8 +324,9 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
         'numpy' is the NumPy implementation; 'cpu' and 'cuda' run the same sums with torch on that device;
         'auto' takes 'cuda' when torch sees a GPU, else 'numpy'.
     variance : bool
-        Also the variance across the views (``RefocusedStack.variance``): one more channel to resample and two more
-        to sum, about half as much time again.
+        Also the variance across the views (``RefocusedStack.variance``), about twice the time. ``stack`` is then
+        the mean of the views' resampled samples weighted by their resampled apertures (where a point has all its
+        views the same as without, to 0.1 % RMS of the texture's contrast).
 
     Returns
     -------
@@ -366,19 +367,18 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     wo, ho = (np.floor((p_hi - p_lo) / step) + 1).astype(np.int64)
     p0 = p_hi - step * np.array([wo - 1, ho - 1], np.float64)
     # (N, S rows, C channels, S columns): the rows are resampled for all channels in one matrix product. Channels:
-    # weighted samples, [samples,] weights (the last). With the variance, the moments are taken of each EI's
-    # resampled samples (_view_moments).
-    # Resampling the squares instead would add the spread of the samples under the kernel, which depends on each
-    # EI's sampling phase and so on the plane.
-    channels = [eis.images * eis.aperture] + ([eis.images] if variance else [])
-    values = np.stack(channels + [np.broadcast_to(eis.aperture, eis.images.shape)], axis=2)
+    # weighted samples and weights; with the variance, samples and weights, whose moments are taken per EI
+    # (_view_moments): resampling squared EIs instead would add the spread of the samples under the kernel, which
+    # depends on each EI's sampling phase and so on the plane.
+    first = eis.images if variance else eis.images * eis.aperture
+    values = np.stack([first, np.broadcast_to(eis.aperture, eis.images.shape)], axis=2)
     run = _refocus_numpy if device == "numpy" else _refocus_torch
-    stack, views = run(values, eis, d, p0, step, (ho, wo), device)
+    stack, views = run(values, eis, d, p0, step, (ho, wo), device, variance)
     var = None
     if variance:
-        stack, first, second = stack[:, 0], stack[:, 1], stack[:, 2]
+        stack, second = stack[:, 0], stack[:, 1]
         # E[x^2] - E[x]^2 in float32: cancellation leaves ~1e-7 of the squared level, below the sensor noise.
-        var = np.maximum(second - first * first, 0.0, out=second)
+        var = np.maximum(second - stack * stack, 0.0, out=second)
     return RefocusedStack(stack=stack, disparity_px=d, views=views, xi_origin_px=eis.reference_px - p0, step_px=step,
                           reference_px=eis.reference_px, pitch_px=pitch, full_views=_full_views(views, pitch / step),
                           variance=var)
@@ -400,16 +400,13 @@ def _full_views(views: np.ndarray, pitch_out: float) -> float:
 
 
 def _view_moments(patches: Any, out: Any) -> Any:
-    """(N, count, 4, count) contributions ``(L(w E), w' s, w' s^2, w')`` of resampled EIs given as (N, count, 3,
-    count) ``(L(w E), s = L(E), w' = L(w))`` (``L`` the resampling; NumPy or torch arrays), written into ``out``.
-
-    The mean channel stays the plain refocus; the variance's two moments weigh each view's sample by its
-    resampled aperture, so that they belong to one weighted set of samples.
+    """(N, count, 3, count) contributions ``(w' s, w' s^2, w')`` of resampled EIs given as (N, count, 2, count)
+    ``(s = L(E), w' = L(w))`` (``L`` the resampling; NumPy or torch arrays), written into ``out``: each view's
+    sample weighted by its resampled aperture, both moments of one weighted set of samples.
     """
-    out[:, :, 0] = patches[:, :, 0]
-    out[:, :, 3] = patches[:, :, 2]
-    out[:, :, 1] = patches[:, :, 1] * patches[:, :, 2]
-    out[:, :, 2] = out[:, :, 1] * patches[:, :, 1]
+    out[:, :, 2] = patches[:, :, 1]
+    out[:, :, 0] = patches[:, :, 0] * patches[:, :, 1]
+    out[:, :, 1] = out[:, :, 0] * patches[:, :, 0]
     return out
 
 
@@ -430,11 +427,11 @@ def _cuda_available() -> bool:
 
 
 def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
-                   out_shape: tuple[int, int], device: str) -> tuple[np.ndarray, np.ndarray]:
-    """Returns the (K, H, W) normalised sums (K, 3, H, W with the variance's moments) and the views."""
+                   out_shape: tuple[int, int], device: str, variance: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Returns the (K, H, W) normalised sums (K, 2, H, W: the two moments, with the variance) and the views."""
     ho, wo = out_shape
     n, size, nc = values.shape[:3]
-    na = 4 if nc == 3 else nc  # summed channels
+    na = 3 if variance else nc  # summed channels
     rows = values.reshape(n, size, nc * size)
     stack = np.zeros((len(d), na - 1, ho, wo), np.float32)
     views = np.full((ho, wo), np.inf, np.float32)
@@ -445,8 +442,8 @@ def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         m = len(bx)
         # (N, count rows, C channels, count columns): resample the rows of all channels, then the columns.
         patches = np.matmul(np.matmul(by, rows[part]).reshape(m, nc * count, size), bx).reshape(m, count, nc, count)
-        if nc == 3:
-            patches = _view_moments(patches, np.empty((m, count, 4, count), np.float32))
+        if variance:
+            patches = _view_moments(patches, np.empty((m, count, 3, count), np.float32))
         acc = np.zeros((shape[0], na, shape[1]), np.float32)
         for x0, y0, patch in zip(first[part, 0] + pad[0], first[part, 1] + pad[1], patches):
             acc[y0:y0 + count, :, x0:x0 + count] += patch
@@ -469,7 +466,7 @@ def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
 
 
 def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
-                   out_shape: tuple[int, int], device: str) -> tuple[np.ndarray, np.ndarray]:
+                   out_shape: tuple[int, int], device: str, variance: bool) -> tuple[np.ndarray, np.ndarray]:
     import torch
 
     if device == "cuda" and not torch.cuda.is_available():
@@ -477,7 +474,7 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
     dev = torch.device(device)
     ho, wo = out_shape
     n, size, nc = values.shape[:3]
-    na = 4 if nc == 3 else nc  # summed channels
+    na = 3 if variance else nc  # summed channels
     rows = torch.from_numpy(np.ascontiguousarray(values).reshape(n, size, nc * size)).to(dev)
     stack = torch.zeros((len(d), na - 1, ho, wo), dtype=torch.float32, device=dev)
     views = torch.full((ho, wo), float("inf"), dtype=torch.float32, device=dev)
@@ -489,9 +486,9 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         tbx = torch.from_numpy(np.ascontiguousarray(bx)).to(dev)
         tby = torch.from_numpy(np.ascontiguousarray(by)).to(dev)
         patches = torch.bmm(torch.bmm(tby, rows).reshape(n, nc * count, size), tbx)  # (N, count * C, count)
-        if nc == 3:
+        if variance:
             patches = _view_moments(patches.view(n, count, nc, count),
-                                    torch.empty((n, count, 4, count), dtype=torch.float32, device=dev))
+                                    torch.empty((n, count, 3, count), dtype=torch.float32, device=dev))
         (px, py), (hp, wp) = _padding(first, count, out_shape)
         span = torch.arange(count, device=dev)
         r = torch.from_numpy(first[:, 1] + py).to(dev)[:, None, None, None] + span[None, :, None, None]
