@@ -292,6 +292,21 @@ def test_step_height_at_design_scale_and_after_calibration(white_and_grid):
     assert np.median(np.abs(err)) < 6.0
 
 
+def test_step_height_with_the_view_variance(white_and_grid):
+    # The goal, with cost='variance' in the bench's hardest configuration (a 60 um step measured over
+    # -50..150 um: -1.1..-1.8 % over four seeds; the focus cost -4.1..+1.3 %, docs/lightfield.md).
+    white, grid = white_and_grid
+    surface = surfaces.step(SHAPE, OPTICS.px_um, height_um=60.0, texture_scale_um=10.0, texture_seed=5)
+    depth = depth_from_light_field(correct_frame(frame_of(surface, 5), white=white), grid, geometry_of(OPTICS),
+                                   range_um=(-50.0, 150.0), n_planes=64, device="numpy", cost="variance")
+    truth, inside = truth_on_grid(depth, surface)
+    valid = depth.valid & inside
+    step = np.median(depth.height_um[valid & (truth > 30.0)]) - np.median(depth.height_um[valid & (truth < 30.0)])
+    assert step == pytest.approx(60.0, rel=0.02)
+    err = depth.height_um[valid] - truth[valid]
+    assert np.sqrt(np.mean(err ** 2)) < 6.0 and np.median(np.abs(err)) < 2.0  # measured 4.7 and 1.0 um
+
+
 def test_spherical_cap_accuracy(white_and_grid):
     white, grid = white_and_grid
     cap = surfaces.spherical_cap(SHAPE, OPTICS.px_um, radius_um=400.0, height_um=100.0, texture_scale_um=10.0,
@@ -312,7 +327,7 @@ def test_tilted_plane_scale_fit(white_and_grid):
     geometry = geometry_of(OPTICS)
     depth = depth_from_light_field(frame, grid, geometry, range_um=(-50.0, 100.0), n_planes=48, device="numpy")
     calibrated = fit_height_scale(depth, geometry, slope=(0.15, 0.0))
-    # The design scale is 1; the slope measures 1.1 % off here (18 % at a slope of 0.05, docs/lightfield.md).
+    # The design scale is 1; the slope measures 1.1 % off here (0.3-3 % over slopes 0.05-0.15, docs/lightfield.md).
     assert calibrated.height_scale == pytest.approx(1.0, abs=0.05)
     # With the fitted scale the same measurement shows the known slope: a second fit changes nothing.
     rescaled = dataclasses.replace(depth, height_um=calibrated.height_um(depth.disparity_px).astype(np.float32))

@@ -173,7 +173,7 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
         refocused pixel ([4]_, the correspondence cue), box-averaged over ``window``; its reciprocal is the score
         the rest of the pipeline (winner-take-all, interpolation, all-in-focus image, guided filter) sees. At the
         right plane the views differ by the sensor noise only; a focus measure of their mean changes by < 1 %
-        within +-28 um (docs/lightfield.md). Costs a third more refocusing; box aggregation only.
+        within +-28 um (docs/lightfield.md). About twice the refocusing time; box aggregation only.
     **sff_options
         Passed to :func:`processing.sff.shape_from_focus` (``measure``, ``window``, ``refine``, ...), over
         :data:`SFF_DEFAULTS`. The stack's "heights" there are the planes' disparities.
