@@ -376,9 +376,13 @@ def refocus(eis: ElementalImages, disparities_px: Any, *, step_px: float | None 
     stack, views = run(values, eis, d, p0, step, (ho, wo), device, variance)
     var = None
     if variance:
-        stack, second = stack[:, 0], stack[:, 1]
+        stack, second, spread = stack[:, 0], stack[:, 1], stack[:, 2]
         # E[x^2] - E[x]^2 in float32: cancellation leaves ~1e-7 of the squared level, below the sensor noise.
         var = np.maximum(second - stack * stack, 0.0, out=second)
+        # Unbiased for weighted samples: the plain weighted variance of noise is sigma^2 (1 - sum w^2 / (sum w)^2),
+        # smaller where fewer views carry the weight, and their number falls with the plane's disparity (flat
+        # planes measured +0.8..+1.2 um high without the factor, +0.4..+0.8 um with it).
+        var /= np.maximum(1.0 - spread, 1e-3)
     return RefocusedStack(stack=stack, disparity_px=d, views=views, xi_origin_px=eis.reference_px - p0, step_px=step,
                           reference_px=eis.reference_px, pitch_px=pitch, full_views=_full_views(views, pitch / step),
                           variance=var)
@@ -400,11 +404,13 @@ def _full_views(views: np.ndarray, pitch_out: float) -> float:
 
 
 def _view_moments(patches: Any, out: Any) -> Any:
-    """(N, count, 3, count) contributions ``(w' s, w' s^2, w')`` of resampled EIs given as (N, count, 2, count)
-    ``(s = L(E), w' = L(w))`` (``L`` the resampling; NumPy or torch arrays), written into ``out``: each view's
-    sample weighted by its resampled aperture, both moments of one weighted set of samples.
+    """(N, count, 4, count) contributions ``(w' s, w' s^2, w'^2, w')`` of resampled EIs given as (N, count, 2,
+    count) ``(s = L(E), w' = L(w))`` (``L`` the resampling; NumPy or torch arrays), written into ``out``: each
+    view's sample weighted by its resampled aperture, both moments of one weighted set of samples, and the squared
+    weights for the unbiased variance.
     """
-    out[:, :, 2] = patches[:, :, 1]
+    out[:, :, 3] = patches[:, :, 1]
+    out[:, :, 2] = patches[:, :, 1] * patches[:, :, 1]
     out[:, :, 0] = patches[:, :, 0] * patches[:, :, 1]
     out[:, :, 1] = out[:, :, 0] * patches[:, :, 0]
     return out
@@ -428,10 +434,11 @@ def _cuda_available() -> bool:
 
 def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: np.ndarray, step: float,
                    out_shape: tuple[int, int], device: str, variance: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Returns the (K, H, W) normalised sums (K, 2, H, W: the two moments, with the variance) and the views."""
+    """Returns the (K, H, W) normalised sums (with the variance (K, 3, H, W): the two moments and
+    ``sum w^2 / (sum w)^2``) and the views."""
     ho, wo = out_shape
     n, size, nc = values.shape[:3]
-    na = 3 if variance else nc  # summed channels
+    na = 4 if variance else nc  # summed channels
     rows = values.reshape(n, size, nc * size)
     stack = np.zeros((len(d), na - 1, ho, wo), np.float32)
     views = np.full((ho, wo), np.inf, np.float32)
@@ -443,7 +450,7 @@ def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         # (N, count rows, C channels, count columns): resample the rows of all channels, then the columns.
         patches = np.matmul(np.matmul(by, rows[part]).reshape(m, nc * count, size), bx).reshape(m, count, nc, count)
         if variance:
-            patches = _view_moments(patches, np.empty((m, count, 3, count), np.float32))
+            patches = _view_moments(patches, np.empty((m, count, 4, count), np.float32))
         acc = np.zeros((shape[0], na, shape[1]), np.float32)
         for x0, y0, patch in zip(first[part, 0] + pad[0], first[part, 1] + pad[1], patches):
             acc[y0:y0 + count, :, x0:x0 + count] += patch
@@ -461,6 +468,8 @@ def _refocus_numpy(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
             acc += other.result()
             den = acc[py:py + ho, na - 1, px:px + wo]
             np.divide(acc[py:py + ho, :na - 1, px:px + wo].transpose(1, 0, 2), den, out=stack[k], where=den > 1e-3)
+            if variance:
+                np.divide(stack[k, 2], den, out=stack[k, 2], where=den > 1e-3)
             np.minimum(views, den, out=views)
     return (stack[:, 0] if na == 2 else stack), np.maximum(views, 0.0)
 
@@ -474,7 +483,7 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
     dev = torch.device(device)
     ho, wo = out_shape
     n, size, nc = values.shape[:3]
-    na = 3 if variance else nc  # summed channels
+    na = 4 if variance else nc  # summed channels
     rows = torch.from_numpy(np.ascontiguousarray(values).reshape(n, size, nc * size)).to(dev)
     stack = torch.zeros((len(d), na - 1, ho, wo), dtype=torch.float32, device=dev)
     views = torch.full((ho, wo), float("inf"), dtype=torch.float32, device=dev)
@@ -488,7 +497,7 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         patches = torch.bmm(torch.bmm(tby, rows).reshape(n, nc * count, size), tbx)  # (N, count * C, count)
         if variance:
             patches = _view_moments(patches.view(n, count, nc, count),
-                                    torch.empty((n, count, 3, count), dtype=torch.float32, device=dev))
+                                    torch.empty((n, count, 4, count), dtype=torch.float32, device=dev))
         (px, py), (hp, wp) = _padding(first, count, out_shape)
         span = torch.arange(count, device=dev)
         r = torch.from_numpy(first[:, 1] + py).to(dev)[:, None, None, None] + span[None, :, None, None]
@@ -498,7 +507,10 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         acc = acc.reshape(hp, na, wp)[py:py + ho, :, px:px + wo]
         num, den = acc[:, :na - 1].transpose(0, 1), acc[:, na - 1]
         ok = den > 1e-3
-        stack[k] = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), stack[k])
+        safe = torch.where(ok, den, torch.ones_like(den))
+        stack[k] = torch.where(ok, num / safe, stack[k])
+        if variance:
+            stack[k, 2] = torch.where(ok, stack[k, 2] / safe, stack[k, 2])
         views = torch.minimum(views, den)
     out = stack[:, 0] if na == 2 else stack
     return out.cpu().numpy(), views.clamp(min=0.0).cpu().numpy()
