@@ -144,8 +144,8 @@ def test_flat_plane_heights_are_unbiased(white_and_grid, height_um):
 
 @pytest.mark.parametrize("height_um", [0.0, 100.0])
 def test_view_variance_cost_on_flat_planes(white_and_grid, height_um):
-    # The same frames as test_flat_plane_heights_are_unbiased: the views' variance measured RMSE 1.9 and 1.8 um
-    # (median +0.8, +1.2 um) where the focus measure has 4.9 and 5.9 um (docs/lightfield.md).
+    # The same frames as test_flat_plane_heights_are_unbiased: the views' variance measured RMSE 1.8 and 1.7 um
+    # (median +0.4, +0.8 um) where the focus measure has 4.9 and 5.9 um (docs/lightfield.md).
     white, grid = white_and_grid
     plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=height_um, texture_scale_um=10.0,
                                   texture_seed=4)
@@ -154,8 +154,8 @@ def test_view_variance_cost_on_flat_planes(white_and_grid, height_um):
     assert depth.options["cost"] == "variance"
     err, coverage = accuracy(depth, plane)
     assert coverage > 0.6
-    assert abs(np.median(err)) < 1.5
-    assert np.sqrt(np.mean(err ** 2)) < 4.0
+    assert abs(np.median(err)) < 1.2
+    assert np.sqrt(np.mean(err ** 2)) < 3.0
 
 
 def test_view_variance_unbiased_without_noise(white_and_grid):
