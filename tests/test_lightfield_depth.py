@@ -149,9 +149,12 @@ def test_view_variance_cost_on_flat_planes(white_and_grid, height_um):
     white, grid = white_and_grid
     plane = surfaces.tilted_plane(SHAPE, OPTICS.px_um, slope_x=0.0, offset_um=height_um, texture_scale_um=10.0,
                                   texture_seed=4)
+    calls = []
     depth = depth_from_light_field(correct_frame(frame_of(plane, 4), white=white), grid, geometry_of(OPTICS),
-                                   range_um=(-50.0, 150.0), n_planes=64, device="numpy", cost="variance")
+                                   range_um=(-50.0, 150.0), n_planes=64, device="numpy", cost="variance",
+                                   progress=lambda *args: calls.append(args))
     assert depth.options["cost"] == "variance"
+    assert calls == []  # the service passes a progress callback; box aggregation does not call it
     err, coverage = accuracy(depth, plane)
     assert coverage > 0.6
     assert abs(np.median(err)) < 1.2

@@ -260,8 +260,11 @@ def _view_agreement(images: np.ndarray, variance: np.ndarray, planes_px: np.ndar
     """Shape from focus with ``1 / (box mean of the views' variance)`` as each plane's score.
 
     The score goes through :class:`processing.sff.FocusAccumulator`'s fold in place of its focus measure, so
-    the peak fit, all-in-focus image, confidence and refinement are the focus path's.
+    the peak fit, all-in-focus image, confidence and refinement are the focus path's. ``options`` are those of
+    :func:`processing.sff.shape_from_focus`, ``progress`` included.
     """
+    options = dict(options)
+    progress = options.pop("progress", None)
     acc = FocusAccumulator(**options)
     window = acc.options["window"]
     # Keeps the score finite on noise-free input; far below the variance of 12-bit sensor noise (~1e-5 of the
@@ -270,7 +273,7 @@ def _view_agreement(images: np.ndarray, variance: np.ndarray, planes_px: np.ndar
     for k in range(len(planes_px)):
         score = np.reciprocal(box_mean(variance[k], window) + eps)
         acc._fold(images[k], float(planes_px[k]), (score, None))
-    return acc.result()
+    return acc.result(progress)
 
 
 def fit_height_scale(depth: LightFieldDepth, geometry: MlaGeometry, *, step_um: float | None = None,

@@ -403,16 +403,16 @@ def _full_views(views: np.ndarray, pitch_out: float) -> float:
     return float(np.percentile(cv2.erode(views, disc, borderType=cv2.BORDER_CONSTANT, borderValue=0.0), 90))
 
 
-def _view_moments(patches: Any, out: Any) -> Any:
+def _view_moments(patches: Any, out: Any, multiply: Any = np.multiply) -> Any:
     """(N, count, 4, count) contributions ``(w' s, w' s^2, w'^2, w')`` of resampled EIs given as (N, count, 2,
-    count) ``(s = L(E), w' = L(w))`` (``L`` the resampling; NumPy or torch arrays), written into ``out``: each
-    view's sample weighted by its resampled aperture, both moments of one weighted set of samples, and the squared
-    weights for the unbiased variance.
+    count) ``(s = L(E), w' = L(w))`` (``L`` the resampling), written into ``out``: each view's sample weighted by its
+    resampled aperture, both moments of one weighted set of samples, and the squared weights for the unbiased
+    variance. ``multiply``: ``np.multiply`` or ``torch.mul`` (writing into ``out`` halves the time of temporaries).
     """
+    w = patches[:, :, 1:2]
+    multiply(patches, w, out=out[:, :, 0:3:2])
+    multiply(out[:, :, 0:1], patches[:, :, 0:1], out=out[:, :, 1:2])
     out[:, :, 3] = patches[:, :, 1]
-    out[:, :, 2] = patches[:, :, 1] * patches[:, :, 1]
-    out[:, :, 0] = patches[:, :, 0] * patches[:, :, 1]
-    out[:, :, 1] = out[:, :, 0] * patches[:, :, 0]
     return out
 
 
@@ -497,7 +497,7 @@ def _refocus_torch(values: np.ndarray, eis: ElementalImages, d: np.ndarray, p0: 
         patches = torch.bmm(torch.bmm(tby, rows).reshape(n, nc * count, size), tbx)  # (N, count * C, count)
         if variance:
             patches = _view_moments(patches.view(n, count, nc, count),
-                                    torch.empty((n, count, 4, count), dtype=torch.float32, device=dev))
+                                    torch.empty((n, count, 4, count), dtype=torch.float32, device=dev), torch.mul)
         (px, py), (hp, wp) = _padding(first, count, out_shape)
         span = torch.arange(count, device=dev)
         r = torch.from_numpy(first[:, 1] + py).to(dev)[:, None, None, None] + span[None, :, None, None]
