@@ -240,6 +240,11 @@ class _LightFieldSpec(CaptureSettings):
     processing: ProcessingOptions = Field(
         default_factory=ProcessingOptions, description="Shape-from-focus options for the refocused stack "
                                                        "(the `eff_*` options do not apply).")
+    cost: Literal["focus", "variance"] = Field(
+        "focus", description="What picks each point's plane: `focus`, the focus measure of the refocused images "
+                             "(seeds 000/001); `variance`, the agreement of the views behind each point (more "
+                             "accurate on the simulator, docs/lightfield.md; box aggregation, no focus measure; "
+                             "about twice the refocusing time).")
 
     @field_validator("range_um")
     @classmethod
@@ -255,6 +260,18 @@ class _LightFieldSpec(CaptureSettings):
             raise ValueError("eff_upper/eff_lower apply to Z-sweeps (edge from focus), not to light-field depth")
         return value
 
+    @field_validator("cost")
+    @classmethod
+    def _variance_needs_box(cls, value: str, info: ValidationInfo) -> str:
+        processing = info.data.get("processing")
+        if value == "variance" and processing is not None:
+            if processing.aggregation == "afva":
+                raise ValueError("'variance' aggregates with the box window only, not processing.aggregation "
+                                 "'afva'")
+            if processing.focus_measure is not None:
+                raise ValueError("'variance' has no focus measure; leave processing.focus_measure unset")
+        return value
+
 
 class SnapshotSpec(_LightFieldSpec):
     """One raw frame (or the average of a few) on the autostereoscopic head -> refocusing + depth with the current
@@ -266,6 +283,7 @@ class SnapshotSpec(_LightFieldSpec):
     model_config = {"json_schema_extra": {"examples": [
         {"kind": "snapshot", "range_um": [-30, 90], "n_planes": 64},
         {"kind": "snapshot", "frames": 4, "light": {"A": 40}},
+        {"kind": "snapshot", "range_um": [-30, 90], "cost": "variance"},
     ]}}
 
 

@@ -86,7 +86,7 @@ def light_field_depth(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometr
     ``progress(fraction, eta_s)`` is called during AFVA training, as in :meth:`service.pipeline.Pipeline.finish`.
     """
     depth = depth_from_light_field(frame, grid, geometry, range_um=spec.range_um, n_planes=spec.n_planes, z_um=z_um,
-                                   progress=progress, **sff_options(spec.processing))
+                                   cost=spec.cost, progress=progress, **sff_options(spec.processing))
     origin = (float(depth.x_um[0]), float(depth.y_um[0]))
     files = write_height_maps(out, depth.height_um, depth.confidence, depth.all_in_focus, depth.px_um, origin)
     summary = {**depth_summary(depth.height_um, depth.confidence), "px_um": depth.px_um, "origin_um": list(origin),

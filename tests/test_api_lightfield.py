@@ -184,6 +184,33 @@ def test_burst_on_the_mla_head_refocuses_the_enhanced_frame(client, world):
     assert np.median(np.abs(error)) < 0.3 * STEP_UM
 
 
+def test_snapshot_by_the_views_variance_against_ground_truth(client, world):
+    if client.get("/api/v1/calibrations/mla").json()["current"] is None:
+        assert run_job(client, {"kind": "calibrate_mla", "frames": 2, "gap_um": GAP_UM})["state"] == "succeeded"
+    snap = run_job(client, {"kind": "snapshot", "range_um": [-0.5 * STEP_UM, 1.5 * STEP_UM], "n_planes": 48,
+                            "cost": "variance"})
+    assert snap["state"] == "succeeded", snap
+    lf = json.loads(result(client, snap, "report.json"))["lightfield"]
+    assert lf["options"]["cost"] == "variance"
+    depth = tifffile.imread(io.BytesIO(result(client, snap, "depth.tiff")))
+    truth_um, inside = truth_on_map(world, lf, depth.shape)
+    valid = np.isfinite(depth) & inside
+    error = depth[valid] - truth_um[valid]
+    top, bottom = valid & (truth_um > STEP_UM / 2), valid & (truth_um < STEP_UM / 2)
+    step = np.median(depth[top]) - np.median(depth[bottom])
+    print(f"snapshot (variance): coverage {valid.sum() / inside.sum():.3f}, RMSE {np.sqrt(np.mean(error ** 2)):.1f} "
+          f"um, median |error| {np.median(np.abs(error)):.1f} um, step {step:.2f} um of {STEP_UM}")
+    assert valid.sum() / inside.sum() > 0.4
+    assert np.median(np.abs(error)) < 0.05 * STEP_UM  # 1.0 um measured (focus cost: 4.2 um)
+    assert step == pytest.approx(STEP_UM, rel=0.02)  # -0.9 % measured (focus cost: -2.8 %)
+    for processing, detail in (({"aggregation": "afva"}, "cost: 'variance' aggregates with the box window only, "
+                                                         "not processing.aggregation 'afva'"),
+                               ({"focus_measure": "sml"}, "cost: 'variance' has no focus measure; leave "
+                                                          "processing.focus_measure unset")):
+        answer = client.post("/api/v1/jobs", json={"kind": "snapshot", "cost": "variance", "processing": processing})
+        assert answer.status_code == 422 and answer.json()["detail"] == detail
+
+
 def test_snapshot_with_afva_reports_training_progress(client, mla_server):
     if client.get("/api/v1/calibrations/mla").json()["current"] is None:
         assert run_job(client, {"kind": "calibrate_mla", "frames": 2, "gap_um": GAP_UM})["state"] == "succeeded"
