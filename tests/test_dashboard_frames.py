@@ -158,16 +158,18 @@ def test_light_field_kinds_refused_then_calibrate_and_snapshot_from_their_forms(
     shot(driver, "results-calibration-1366x768")
 
     start_from_form(driver, mla_server, "snapshot", {'[name="n_planes"]': 16, '[name="range_um.0"]': -30,
-                                                     '[name="range_um.1"]': 90})
+                                                     '[name="range_um.1"]': 90}, {'[name="cost"]': "variance"})
     with mla_server.http() as http:
         snap = finished_job(driver, http)
         assert snap["state"] == "succeeded", snap
         assert snap["spec"]["range_um"] == [-30, 90] and snap["spec"]["n_planes"] == 16
+        assert snap["spec"]["cost"] == "variance"
         report = http.get(f"{snap['results_url']}/report.json").json()
         depth = tifffile.imread(io.BytesIO(http.get(f"{snap['results_url']}/depth.tiff").content))
     open_result(driver, mla_server, snap["id"])
     rows = report_rows(driver)
     assert rows["MLA calibration"] == mine["version"] and rows["Refocused planes"] == "16"
+    assert rows["Plane picked by"] == "variance"
     assert rows["Valid fraction"] == f"{100 * report['lightfield']['valid_fraction']:.1f} %"
     # The readout under the cursor is the map's own height, at the light-field grid's lateral position.
     lf = report["lightfield"]

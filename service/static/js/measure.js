@@ -105,6 +105,7 @@ function frameSpec(spec) {
     if (text("solve_scale")) spec.solve_scale = Number(text("solve_scale"));
   }
   if (!field("range_um.0").closest("[hidden]")) {
+    if (text("cost")) spec.cost = text("cost");
     const range = [numberIfSet("range_um.0"), numberIfSet("range_um.1")];
     // Half a range goes as null, for the API to name what is missing.
     if (range.some((v) => v !== undefined)) spec.range_um = range.map((v) => v ?? null);

@@ -123,7 +123,8 @@ function showReport(rep) {
   if (lightfield) {
     rows.push(["Map grid / µm per px", fmt(lightfield.px_um, 3)],
       ["Map origin x, y / µm", lightfield.origin_um.map((v) => fmt(v, 1)).join(", ")],
-      ["Refocused planes", lightfield.planes && lightfield.planes.n]);
+      ["Refocused planes", lightfield.planes && lightfield.planes.n],
+      ["Plane picked by", lightfield.options && lightfield.options.cost]);
   }
   const dense = rep.sff || lightfield;
   if (dense) {
