@@ -398,6 +398,28 @@ class FocusAccumulator:
             if len(self._z) >= 2 and (z - self._z[-1]) * (self._z[1] - self._z[0]) < 0:
                 raise ValueError(f"z_um {z} µm breaks the monotonic order of the sweep (previous {self._z[-1]})")
 
+    def add_scored(self, image: np.ndarray, z_um: float, score: np.ndarray) -> None:
+        """Add one slice whose focus the caller measured with another cue (e.g. the agreement of a light field's
+        views): ``score`` (H, W) float32, larger is better, takes the place of the focus measure; the rest of the
+        pipeline (winner-take-all, interpolation, all-in-focus image, confidence, refinement) is the same.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`add`; also for a score of another shape than the image, not float32 or not finite, and for
+            an accumulator with ``edges=True`` (edge from focus needs its own Sobel measure).
+        """
+        check_image(image)
+        self._check_slice(image, z_um)
+        if self.edges:
+            raise ValueError("add_scored needs an accumulator without edges=True")
+        if not isinstance(score, np.ndarray) or score.shape != image.shape or score.dtype != np.float32:
+            raise ValueError(f"score must be a float32 array of the image's shape {image.shape}, got "
+                             f"{getattr(score, 'dtype', type(score).__name__)} {getattr(score, 'shape', '')}")
+        if not np.isfinite(score).all():
+            raise ValueError("score must be finite")
+        self._fold(image, float(z_um), (score, None))
+
     def _measure(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Focus of one slice for the dense tracker and, with ``edges``, the raw Sobel energy (thread-safe)."""
         dense = focus_measure(image, self.options["measure"], self.options["window"])

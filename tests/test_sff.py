@@ -140,6 +140,27 @@ def test_batch_and_accumulator_give_identical_results(options):
     assert batch.options == single.options
 
 
+def test_a_caller_measured_score_runs_the_same_pipeline():
+    z = np.arange(12) * 2.0
+    yy, xx = np.indices((64, 80))
+    stack = synthetic_stack(z, 6.0 + 0.1 * xx + 0.02 * yy)
+    batch = shape_from_focus(stack, z)
+    acc = FocusAccumulator()
+    window = acc.options["window"]
+    for image, zk in zip(stack, z):
+        acc.add_scored(image, zk, focus_measure(image, "tenengrad", window))
+    np.testing.assert_array_equal(acc.result().depth_um, batch.depth_um)
+
+    image = stack[0]
+    with pytest.raises(ValueError, match=r"score must be a float32 array of the image's shape \(64, 80\), got "
+                                         r"float64 \(64, 80\)"):
+        FocusAccumulator().add_scored(image, 0.0, np.zeros(image.shape))
+    with pytest.raises(ValueError, match="score must be finite"):
+        FocusAccumulator().add_scored(image, 0.0, np.full(image.shape, np.nan, np.float32))
+    with pytest.raises(ValueError, match="add_scored needs an accumulator without edges=True"):
+        FocusAccumulator(edges=True).add_scored(image, 0.0, np.zeros(image.shape, np.float32))
+
+
 def test_textbook_options_match_the_full_volume_textbook_implementation():
     z = np.arange(14) * 2.0
     yy, xx = np.indices((64, 80))

@@ -259,7 +259,7 @@ def _view_agreement(images: np.ndarray, variance: np.ndarray, planes_px: np.ndar
                      options: dict[str, Any]) -> FocusResult:
     """Shape from focus with ``1 / (box mean of the views' variance)`` as each plane's score.
 
-    The score goes through :class:`processing.sff.FocusAccumulator`'s fold in place of its focus measure, so
+    The score goes to :meth:`processing.sff.FocusAccumulator.add_scored` in place of its focus measure, so
     the peak fit, all-in-focus image, confidence and refinement are the focus path's. ``options`` are those of
     :func:`processing.sff.shape_from_focus`, ``progress`` included.
     """
@@ -272,7 +272,7 @@ def _view_agreement(images: np.ndarray, variance: np.ndarray, planes_px: np.ndar
     eps = np.float32(1e-9 * float(np.mean(images[len(images) // 2])) ** 2 + 1e-30)
     for k in range(len(planes_px)):
         score = np.reciprocal(box_mean(variance[k], window) + eps)
-        acc._fold(images[k], float(planes_px[k]), (score, None))
+        acc.add_scored(images[k], float(planes_px[k]), score)
     return acc.result(progress)
 
 
