@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -20,24 +21,26 @@ import plyfile
 import tifffile
 
 
-def _atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
-    """Run ``write(tmp_path)`` and move the result to ``path``; the temp file is removed on failure.
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; on success it is fsynced and renamed to ``path``, on failure
+    removed.
 
     The data are flushed to disk before the rename: otherwise a power cut soon after can leave the final name
-    pointing at an empty file on file systems that delay allocation.
+    pointing at an empty file on file systems that delay allocation. The temporary name keeps the suffix, because
+    some writers (OpenCV) choose the format by it.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{secrets.token_hex(4)}-{path.name}")
     try:
-        write(tmp)
+        yield tmp
         with open(tmp, "rb+") as handle:
             os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
-    return path
 
 
 def _check_2d(name: str, image: np.ndarray) -> np.ndarray:
@@ -75,8 +78,9 @@ def write_tiff(path: str | os.PathLike, image: np.ndarray, *, unit: str | None =
     if image.dtype not in (np.uint8, np.uint16, np.float32):
         raise ValueError(f"image dtype must be uint8, uint16, float32 or float64, got {image.dtype}")
     description = json.dumps({"unit": unit, "invalid": "NaN" if image.dtype.kind == "f" else None})
-    return _atomic_write(path, lambda tmp: tifffile.imwrite(tmp, image, description=description,
-                                                            metadata=None))
+    with atomic_path(path) as tmp:
+        tifffile.imwrite(tmp, image, description=description, metadata=None)
+    return Path(path)
 
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
@@ -100,7 +104,9 @@ def _write_encoded(path: str | os.PathLike, ext: str, image: np.ndarray) -> Path
     ok, buf = cv2.imencode(ext, image)
     if not ok:
         raise ValueError(f"cv2 could not encode a {image.shape} {image.dtype} image as {ext}")
-    return _atomic_write(path, lambda tmp: Path(tmp).write_bytes(buf.tobytes()))
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
+    return Path(path)
 
 
 def _nice_length(target: float) -> float:
@@ -221,4 +227,6 @@ def write_ply(path: str | os.PathLike, points_um: np.ndarray, intensity: np.ndar
         grey = np.rint((inten - lo) * (255.0 / (hi - lo))) if hi > lo else np.full(inten.shape, 128.0)
         vertex["red"] = vertex["green"] = vertex["blue"] = grey.astype(np.uint8)
     data = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
-    return _atomic_write(path, lambda tmp: data.write(tmp))
+    with atomic_path(path) as tmp:
+        data.write(str(tmp))
+    return Path(path)

@@ -19,10 +19,9 @@ import hashlib
 import json
 import os
 import re
-import secrets
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+
+from processing.export import atomic_path  # one atomic write for the service's files and the results
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 
@@ -32,24 +31,6 @@ def safe_name(name: str, *, what: str = "name") -> str:
     if not _SAFE_NAME.match(name) or ".." in name:
         raise ValueError(f"{what}: {name!r} is not a plain file name")
     return name
-
-
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """A temporary path beside ``path`` to write to; on success it is fsynced and renamed to ``path``.
-
-    The temporary name keeps the suffix, because some writers (OpenCV) choose the format by it.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{secrets.token_hex(4)}-{path.name}")
-    try:
-        yield tmp
-        with open(tmp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def write_bytes(path: Path, data: bytes) -> None:
