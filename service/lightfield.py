@@ -115,7 +115,8 @@ def snapshot(frames: np.ndarray, calibration: MlaCalibration, spec: SnapshotSpec
 
 
 def burst(frames: np.ndarray, timestamps_ns: list[int], spec: BurstSpec, calibration: MlaCalibration | None,
-          z_um: float, out: Path, warn: Callable[[str], None], progress: ProgressCallback | None = None) -> tuple[dict, Files]:
+          z_um: float, out: Path, warn: Callable[[str], None], progress: ProgressCallback | None = None
+          ) -> tuple[dict, Files]:
     """Register and super-resolve the burst; with a calibration (autostereoscopic head) also refocus + depth.
 
     The report lists each frame's offset against frame 0 with its exposure-start time (seed 000's jitter analysis,

@@ -277,6 +277,7 @@ class JobQueue:
         results = job_dir / "results"
         started = time.perf_counter()
         summary: dict = {"z_um": z_um, "frames": total}
+        progress = context.processing_progress(total)
         try:
             if isinstance(spec, CalibrateMlaSpec):
                 grid, white, geometry = lightfield.calibrate(frames, spec, config)
@@ -287,11 +288,11 @@ class JobQueue:
                 files = [("grid.json", f"Lenslet grid of calibration {record['version']} (now current).")]
             elif isinstance(spec, SnapshotSpec):
                 summary["lightfield"], files = lightfield.snapshot(frames, calibration, spec, z_um, results,
-                                                                   context.warn, context.processing_progress(total))
+                                                                   context.warn, progress)
             else:
                 timestamps_ns = [record.frame["timestamp_ns"] for record in writer.slices]
                 summary["burst"], files = lightfield.burst(frames, timestamps_ns, spec, calibration, z_um, results,
-                                                           context.warn, context.processing_progress(total))
+                                                           context.warn, progress)
         except JobCancelled as exc:
             context.finish("cancelled", f"{exc}; raw data is kept")
             return

@@ -14,6 +14,7 @@ design data) is fitted by :func:`fit_height_scale` on a measurement of a known s
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -131,6 +132,7 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
                            min_views: float | None = None, min_view_fraction: float = 0.99,
                            step_px: float | None = None,
                            device: str = "auto", cost: str = "focus",
+                           progress: Callable[[float, float], None] | None = None,
                            **sff_options: Any) -> LightFieldDepth:
     """Height map from one light-field frame.
 
@@ -174,6 +176,8 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
         the rest of the pipeline (winner-take-all, interpolation, all-in-focus image, guided filter) sees. At the
         right plane the views differ by the sensor noise only; a focus measure of their mean changes by < 1 %
         within +-28 um (docs/lightfield.md). About twice the refocusing time; box aggregation only.
+    progress : callable, optional
+        ``progress(fraction, eta_s)``, called during AFVA training (:func:`processing.sff.shape_from_focus`).
     **sff_options
         Passed to :func:`processing.sff.shape_from_focus` (``measure``, ``window``, ``refine``, ...), over
         :data:`SFF_DEFAULTS`. The stack's "heights" there are the planes' disparities.
@@ -238,7 +242,7 @@ def depth_from_light_field(frame: np.ndarray, grid: LensletGrid, geometry: MlaGe
     stack.stack[:, few] = stack.stack[:, few].mean(axis=0)
     options = {**SFF_DEFAULTS, **sff_options}
     if cost == "focus":
-        result = shape_from_focus(stack.stack, stack.disparity_px, **options)
+        result = shape_from_focus(stack.stack, stack.disparity_px, progress=progress, **options)
     else:
         stack.variance[:, few] = stack.variance[:, few].mean(axis=0)
         result = _view_agreement(stack.stack, stack.variance, stack.disparity_px, options)
@@ -261,10 +265,8 @@ def _view_agreement(images: np.ndarray, variance: np.ndarray, planes_px: np.ndar
 
     The score goes to :meth:`processing.sff.FocusAccumulator.add_scored` in place of its focus measure, so
     the peak fit, all-in-focus image, confidence and refinement are the focus path's. ``options`` are those of
-    :func:`processing.sff.shape_from_focus`, ``progress`` included.
+    :func:`processing.sff.shape_from_focus` (box aggregation: nothing trains, so no progress to report).
     """
-    options = dict(options)
-    progress = options.pop("progress", None)
     acc = FocusAccumulator(**options)
     window = acc.options["window"]
     # Keeps the score finite on noise-free input; far below the variance of 12-bit sensor noise (~1e-5 of the
@@ -273,7 +275,7 @@ def _view_agreement(images: np.ndarray, variance: np.ndarray, planes_px: np.ndar
     for k in range(len(planes_px)):
         score = np.reciprocal(box_mean(variance[k], window) + eps)
         acc.add_scored(images[k], float(planes_px[k]), score)
-    return acc.result(progress)
+    return acc.result()
 
 
 def fit_height_scale(depth: LightFieldDepth, geometry: MlaGeometry, *, step_um: float | None = None,
