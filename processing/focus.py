@@ -120,8 +120,8 @@ def focus_measure(image: np.ndarray, measure: str = "tenengrad", window: int = 9
 def sobel_energy(image: np.ndarray) -> np.ndarray:
     """``Gx**2 + Gy**2`` of the 3x3 Sobel kernels ([3]_ eq. 4-5), float32, in raw intensity units.
 
-    For integer images the gradients are exact integers in float32 and so are their squares for uint8, which
-    lets edge from focus evaluate the same values at a few points without computing whole frames.
+    For integer images the gradients are exact integers in float32 and so are their squares for uint8, so the
+    8-bit path below gives the same values as the float one.
     """
     if image.dtype == np.uint8:
         # One pass for both gradients in int16 (exact for 8 bit), then float32: the same values, 15 % faster.
