@@ -122,7 +122,9 @@ def main() -> None:
         "The overhead is mostly CPU shared with the simulator on this 2-core machine: processing (about 7 ms per "
         "slice) runs while the simulated camera renders the next frame, which real hardware would not ask of the "
         "CPU. Raw-data writes (two fsynced files per slice) overlap the next stage move. Runs on a busy machine "
-        "vary: earlier runs of the same command gave ratios up to 1.34.",
+        "vary: runs of the same command gave ratios of 1.08-1.34 (2026-12-12, load 5-9) and 1.15-1.22 (2026-12-15, "
+        "load ~1, where the bare loop is faster); the code of 2026-12-12 measured back to back with today's gave "
+        "1.15-1.16 against 1.18.",
         "",
     ]
     text = "\n".join(lines)
