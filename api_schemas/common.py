@@ -45,7 +45,10 @@ def error_responses(*codes: int) -> dict[int | str, dict]:
              "that decodes to more pixels than allowed.",
         422: "Invalid request; `detail` names the field.",
         429: "Too many failed authentications from this client; `Retry-After` says when to try again.",
+        502: "A device failed: it refused the command, answered garbage, or its link is lost (`detail` names the "
+             "device and command).",
         503: "The instrument is emergency-stopped or not available.",
+        504: "A device did not answer within its timeout.",
     }
     if 401 in codes:  # every route with a key is behind the failed-authentication throttle and the body cap
         codes = tuple(sorted({*codes, 413, 429}))

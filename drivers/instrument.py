@@ -3,6 +3,11 @@
 Only one client drives the hardware at a time: a job (or a CLI command) takes :meth:`Instrument.session`, which
 holds the hardware lock for its duration. Status and emergency stop never take the lock, so an operator can always
 see the head and stop it, even while a job holds it.
+
+A stage or light controller whose link was lost (cable, power cycle, a restarted emulator) is reconnected between
+uses, never within one: when a session starts (a job or a direct command: an attempt at once), when the status is
+read (with the link's bounded back-off) and by :meth:`Instrument.reconnect` (the operator's action). A session that
+was running when the link went fails with the device's ``ConnectionLost``; the next one finds the controller again.
 """
 
 from __future__ import annotations
@@ -15,8 +20,9 @@ from typing import Callable, Iterator
 
 from drivers.camera.base import Camera
 from drivers.config import InstrumentConfig
-from drivers.errors import DeviceError
+from drivers.errors import ConnectionLost, DeviceError
 from drivers.light.base import Light
+from drivers.serial_link import CONNECTED, LinkState
 from drivers.stage.base import Stage
 
 
@@ -30,8 +36,15 @@ class EmergencyStopped(DeviceError):
 
 @dataclass
 class DeviceHealth:
+    """Whether a device answered the status read; for a lost link (``connected`` false) since when it is lost
+    (``lost_since``, ``time.time()``), how many reconnection attempts failed and when a status read tries again."""
+
     ok: bool
     message: str = ""
+    connected: bool = True
+    lost_since: float | None = None
+    reconnect_attempts: int = 0
+    retry_in_s: float = 0.0
 
 
 @dataclass
@@ -160,15 +173,24 @@ class Instrument:
         short operator actions (set the light, take a live-view frame) whose effect must outlast the session.
         """
         self.check_not_stopped()
+        with self._held(owner, timeout_s):
+            try:
+                # A device still lost fails at its first use in the session, with the attempt's reason.
+                self._revive(wait_for_backoff=False)
+                yield self
+            finally:
+                if safe_on_exit:
+                    self._safe_state()
+
+    @contextmanager
+    def _held(self, owner: str, timeout_s: float) -> Iterator[None]:
         acquired = self._lock.acquire(timeout=timeout_s) if timeout_s > 0 else self._lock.acquire(blocking=False)
         if not acquired:
             raise InstrumentBusy(f"the hardware is in use by {self._owner}", device="instrument")
         self._owner = owner
         try:
-            yield self
+            yield
         finally:
-            if safe_on_exit:
-                self._safe_state()
             self._owner = None
             self._lock.release()
 
@@ -207,29 +229,58 @@ class Instrument:
         return self._estop_reason
 
     def _safe_state(self) -> None:
-        # Each device separately: a dead camera must not keep the stage moving or the light on.
+        # Each device separately: a dead camera must not keep the stage moving or the light on. A lost link is not
+        # reconnected here (a connection attempt may take seconds): its device raises at once.
         for action in (self.stage.stop, self.light.off, self.camera.stop):
             try:
                 action()
             except DeviceError:
                 pass
 
+    # -- lost links ------------------------------------------------------------------------------------------
+    def _revive(self, *, wait_for_backoff: bool) -> dict[str, ConnectionLost]:
+        """Reconnect the stage and light where their link is lost; the failures, by device."""
+        failed: dict[str, ConnectionLost] = {}
+        for name, device in (("stage", self.stage), ("light", self.light)):
+            if device.connection().lost_since is not None:
+                try:
+                    device.reconnect(wait_for_backoff=wait_for_backoff)
+                except ConnectionLost as exc:
+                    failed[name] = exc
+        return failed
+
+    def reconnect(self, owner: str, timeout_s: float = 0.0) -> dict[str, ConnectionLost]:
+        """Reconnect every device whose link was lost, now (the operator's action; no back-off), holding the
+        hardware for ``owner`` as :meth:`session` does (:class:`InstrumentBusy` while a job holds it: a link lost
+        during a job is not restored under it). Also while the stop is latched: nothing moves. Returns the
+        devices that are still lost, with why."""
+        with self._held(owner, timeout_s):
+            return self._revive(wait_for_backoff=False)
+
     # -- status ----------------------------------------------------------------------------------------------
     def status(self) -> InstrumentStatus:
         """A snapshot of every device; a device that does not answer is reported unhealthy, not raised."""
         health: dict[str, DeviceHealth] = {}
 
-        def probe(name: str, read: Callable[[], dict]) -> dict | None:
+        # Reading the status is the routine use that finds a controller back, at the back-off's pace; not while a
+        # session runs, which must not carry on with a controller that may have been restarted under it.
+        if self._owner is None:
+            self._revive(wait_for_backoff=True)
+
+        def probe(name: str, read: Callable[[], dict], link: Callable[[], LinkState] = lambda: CONNECTED) -> dict | None:
             try:
                 value = read()
             except DeviceError as exc:
-                health[name] = DeviceHealth(False, str(exc))
+                state = link()  # after the read, which may just have lost it
+                health[name] = DeviceHealth(False, str(exc), connected=state.connected, lost_since=state.lost_since,
+                                            reconnect_attempts=state.attempts, retry_in_s=round(state.retry_in_s, 2))
                 return None
             health[name] = DeviceHealth(True)
             return value
 
-        stage = probe("stage", lambda: asdict(self.stage.status()))
-        light = probe("light", lambda: {ch: asdict(st) for ch, st in self.light.state().items()})
+        stage = probe("stage", lambda: asdict(self.stage.status()), self.stage.connection)
+        light = probe("light", lambda: {ch: asdict(st) for ch, st in self.light.state().items()},
+                      self.light.connection)
         camera = probe("camera", lambda: {"info": asdict(self.camera.info()),
                                           "settings": asdict(self.camera.settings()),
                                           "acquiring": self.camera.is_acquiring()})

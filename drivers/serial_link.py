@@ -3,15 +3,23 @@
 A driver holds :attr:`SerialLink.lock` around one request and its answer (or around a command and the ``ERR?``
 that checks it), so a stop sent from another thread never reads an answer meant for someone else.
 
-The link never reconnects by itself: a controller that vanished may have been power-cycled and lost its state
-(referencing, set points), and a driver that silently carried on would hide that. After
-:class:`~drivers.errors.ConnectionLost` the port is closed; ``close(); open()`` connects again.
+After :class:`~drivers.errors.ConnectionLost` the port is closed and the link is *lost*: every command raises
+:class:`~drivers.errors.NotConnected` at once, saying since when and why, until :meth:`SerialLink.reconnect` connects again. The link never reconnects in the middle
+of a command by itself: a controller that vanished may have been power-cycled and lost its state (referencing, set
+points), and a job that silently carried on would hide that. Its owner (:class:`drivers.instrument.Instrument`)
+reconnects between uses: when a job or command starts, when the status is read (with a bounded back-off, so a
+dead controller is not hammered), or when the operator asks. A reconnection repeats the driver's handshake (the
+``handshake`` given to the link), which re-reads what the driver learned at ``open()``. An outage is logged once
+when it starts and once when it ends, not once per attempt.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
+from dataclasses import dataclass
+from typing import Callable
 
 import serial
 
@@ -20,12 +28,47 @@ try:
 except ImportError:  # not POSIX
     _TermiosError = OSError
 
-from drivers.errors import ConnectionLost, DeviceTimeout, NotConnected
+from drivers.errors import ConnectionLost, DeviceError, DeviceTimeout, NotConnected
+
+log = logging.getLogger("omm3d.devices")
 
 # What a vanished port raises: pyserial's own error, the OS's, or (flushing a hung-up tty) termios'.
 _PORT_ERRORS = (serial.SerialException, OSError, _TermiosError)
 # How long one blocking read may wait before the deadline is checked again; short so a deadline is kept closely.
 _POLL_S = 0.02
+RECONNECT_FIRST_S = 0.25
+"""Wait after the first failed reconnection attempt; it doubles with each further failure ..."""
+RECONNECT_MAX_S = 5.0
+"""... up to this: a controller that is back is found within 5 s by a status poll, and a dead one costs one
+connection attempt per 5 s."""
+
+
+@dataclass(frozen=True)
+class LinkState:
+    """Whether a device's link is up and, while it is lost, since when and when it is tried again.
+
+    Attributes
+    ----------
+    connected
+        True while the port is open (or for a device without a link, such as the simulated ones).
+    lost_since
+        When the link was lost (``time.time()``); ``None`` while connected.
+    attempts
+        Failed reconnection attempts since then.
+    retry_in_s
+        Seconds until a status read tries again (an operator's or a job's attempt does not wait).
+    error
+        Why it was lost, or why the last attempt failed.
+    """
+
+    connected: bool
+    lost_since: float | None = None
+    attempts: int = 0
+    retry_in_s: float = 0.0
+    error: str = ""
+
+
+CONNECTED = LinkState(connected=True)
 
 
 class SerialLink:
@@ -41,9 +84,14 @@ class SerialLink:
         Longest wait for one complete answer, and for a write to drain.
     device
         Name used in error messages (``"stage"``, ``"light"``).
+    handshake
+        Called, holding :attr:`lock`, each time the port has been opened (by :meth:`open` and by
+        :meth:`reconnect`): the driver proves the controller answers and reads what it needs. If it raises, the port
+        is closed again.
     """
 
-    def __init__(self, url: str, *, baudrate: int, timeout_s: float, device: str) -> None:
+    def __init__(self, url: str, *, baudrate: int, timeout_s: float, device: str,
+                 handshake: Callable[[], None] | None = None) -> None:
         if not isinstance(url, str) or not url:
             raise ValueError(f"{device}: port must be a serial device path or pyserial URL, got {url!r}")
         if not isinstance(baudrate, int) or baudrate <= 0:
@@ -55,47 +103,123 @@ class SerialLink:
         self.timeout_s = float(timeout_s)
         self.device = device
         self.lock = threading.RLock()
+        self._handshake = handshake
         self._port: serial.SerialBase | None = None
         self._rx = bytearray()
+        self._opened = False  # open() succeeded and close() was not called since: a closed port is then a loss
+        self._lost_at: float | None = None  # time.monotonic() of the loss; None while connected
+        self._lost_wall = 0.0
+        self._attempts = 0
+        self._next_attempt = 0.0
+        self._error = ""
 
     @property
     def is_open(self) -> bool:
         return self._port is not None
 
     def open(self) -> None:
-        """Open the port. Idempotent. ``ConnectionLost`` if the port cannot be opened."""
+        """Open the port and run the handshake. Idempotent. ``ConnectionLost`` if the port cannot be opened."""
         with self.lock:
             if self._port is not None:
                 return
+            self._connect()
+            self._opened = True
+            self._lost_at = None
+
+    def _connect(self) -> None:
+        try:
+            self._port = serial.serial_for_url(
+                self.url, baudrate=self.baudrate, timeout=_POLL_S, write_timeout=self.timeout_s
+            )
+        except ValueError as exc:
+            raise ValueError(f"{self.device}: port {self.url!r} is not a usable pyserial URL: {exc}") from None
+        except _PORT_ERRORS as exc:
+            raise ConnectionLost(f"cannot open {self.url}: {exc}", device=self.device) from None
+        self._rx.clear()
+        if self._handshake is not None:
             try:
-                self._port = serial.serial_for_url(
-                    self.url, baudrate=self.baudrate, timeout=_POLL_S, write_timeout=self.timeout_s
-                )
-            except ValueError as exc:
-                raise ValueError(f"{self.device}: port {self.url!r} is not a usable pyserial URL: {exc}") from None
-            except _PORT_ERRORS as exc:
-                raise ConnectionLost(f"cannot open {self.url}: {exc}", device=self.device) from None
-            self._rx.clear()
+                self._handshake()
+            except BaseException:
+                self._close_port()
+                raise
 
     def close(self) -> None:
-        """Close the port. Idempotent; never raises."""
+        """Close the port (and forget an outage: a closed link is not lost). Idempotent; never raises."""
         with self.lock:
-            port, self._port = self._port, None
-            self._rx.clear()
-            if port is not None:
-                try:
-                    port.close()
-                except _PORT_ERRORS:
-                    pass
+            self._opened = False
+            self._lost_at = None
+            self._close_port()
+
+    def _close_port(self) -> None:
+        port, self._port = self._port, None
+        self._rx.clear()
+        if port is not None:
+            try:
+                port.close()
+            except _PORT_ERRORS:
+                pass
+
+    def state(self) -> LinkState:
+        """Connected, or lost since when, how often tried and when next (see :class:`LinkState`)."""
+        with self.lock:
+            if self._lost_at is None:
+                return LinkState(connected=self._port is not None, error="" if self._opened else "not open")
+            return LinkState(connected=False, lost_since=self._lost_wall, attempts=self._attempts,
+                             retry_in_s=max(0.0, self._next_attempt - time.monotonic()), error=self._error)
+
+    def reconnect(self, *, wait_for_backoff: bool = False) -> None:
+        """Open the lost port again and repeat the handshake; nothing to do while connected.
+
+        With ``wait_for_backoff`` (a status read) an attempt is made only once the back-off since the last failed
+        one has passed (:data:`RECONNECT_FIRST_S`, doubling up to :data:`RECONNECT_MAX_S`), and ``ConnectionLost``
+        says when the next one is due; without it (a job, a command, the operator) the attempt is made now.
+        Raises ``ConnectionLost`` naming why the attempt failed, and :class:`~drivers.errors.NotConnected` for a
+        link that was never opened or was closed (``open()`` it).
+        """
+        with self.lock:
+            if self._port is not None:
+                return
+            if self._lost_at is None:
+                raise NotConnected(f"{self.url} is not open", device=self.device, command="reconnect")
+            now = time.monotonic()
+            if wait_for_backoff and now < self._next_attempt:
+                raise ConnectionLost(f"{self._lost_message(now)}; next reconnection attempt in "
+                                     f"{self._next_attempt - now:.1f} s", device=self.device, command="reconnect")
+            try:
+                self._connect()
+            except (DeviceError, ValueError) as exc:
+                self._attempts += 1
+                self._error = str(exc).removeprefix(f"{self.device}: ")
+                delay_s = min(RECONNECT_MAX_S, RECONNECT_FIRST_S * 2.0 ** (self._attempts - 1))
+                self._next_attempt = time.monotonic() + delay_s
+                log.debug("%s: reconnection attempt %d failed: %s", self.device, self._attempts, exc)
+                raise ConnectionLost(f"{self._lost_message(now)}; reconnection attempt {self._attempts} failed: "
+                                     f"{self._error}", device=self.device, command="reconnect") from None
+            log.warning("%s: reconnected to %s after %.1f s (%d failed attempts)", self.device, self.url,
+                        time.monotonic() - self._lost_at, self._attempts)
+            self._lost_at = None
+            self._attempts = 0
+
+    def _lost_message(self, now: float) -> str:
+        return f"link to {self.url} lost {now - self._lost_at:.1f} s ago"
 
     def _require(self, command: str) -> serial.SerialBase:
-        if self._port is None:
-            raise NotConnected(f"{self.url} is not open (call open(), or close() and open() after a fault)",
+        if self._port is not None:
+            return self._port
+        if self._lost_at is not None:
+            raise NotConnected(f"{self._lost_message(time.monotonic())} and not reconnected yet ({self._error})",
                                device=self.device, command=command)
-        return self._port
+        raise NotConnected(f"{self.url} is not open (call open())", device=self.device, command=command)
 
     def _lost(self, exc: Exception, command: str) -> ConnectionLost:
-        self.close()
+        self._close_port()
+        # A failure inside open()'s or reconnect()'s handshake is that call's failure, not a new outage.
+        if self._opened and self._lost_at is None:
+            self._lost_at, self._lost_wall = time.monotonic(), time.time()
+            self._attempts, self._next_attempt = 0, 0.0
+            log.warning("%s: link to %s lost (%s, command %r); reconnecting when it is next used", self.device,
+                        self.url, exc, command)
+        self._error = f"{exc}"
         return ConnectionLost(f"link to {self.url} lost: {exc}", device=self.device, command=command)
 
     def send(self, payload: bytes, *, command: str) -> None:
@@ -139,3 +263,19 @@ class SerialLink:
     def deadline(self) -> float:
         """The deadline of an answer to a request sent now."""
         return time.monotonic() + self.timeout_s
+
+
+class Reconnectable:
+    """What :class:`drivers.instrument.Instrument` asks of a device about its link: a driver that talks through a
+    :class:`SerialLink` keeps it in ``_link``; an in-process device has none and is always connected."""
+
+    _link: SerialLink | None = None
+
+    def connection(self) -> LinkState:
+        """Whether the link to the controller is up, or since when it is lost (:class:`LinkState`)."""
+        return CONNECTED if self._link is None else self._link.state()
+
+    def reconnect(self, *, wait_for_backoff: bool = False) -> None:
+        """Connect again after the link was lost (:meth:`SerialLink.reconnect`)."""
+        if self._link is not None:
+            self._link.reconnect(wait_for_backoff=wait_for_backoff)

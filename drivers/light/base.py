@@ -5,6 +5,8 @@ from __future__ import annotations
 import abc
 from dataclasses import dataclass
 
+from drivers.serial_link import Reconnectable
+
 
 @dataclass(frozen=True)
 class ChannelState:
@@ -12,7 +14,7 @@ class ChannelState:
     intensity_pct: float
 
 
-class Light(abc.ABC):
+class Light(Reconnectable, abc.ABC):
     """An LED controller with a few channels (``"A"``, ``"B"``, ``"C"``).
 
     Implementations: :class:`drivers.light.pe.PeLight` (serial, pE-300 style) and

@@ -3,7 +3,8 @@
 Commands end with CR and get exactly one answer line; ``ERR:<reason>`` becomes a
 :class:`~drivers.errors.ControllerError` naming the command. Channel switching goes through the controller's
 selection (``CSN``/``CSF`` act on the selected channels), so :meth:`PeLight.set_on` leaves exactly the channel it
-switched selected. The driver does not reconnect by itself (see :mod:`drivers.serial_link`).
+switched selected. After a lost link, :meth:`PeLight.reconnect` connects again (see :mod:`drivers.serial_link`)
+and re-reads the model and channels; a controller that was restarted has every LED off.
 """
 
 from __future__ import annotations
@@ -35,22 +36,19 @@ class PeLight(Light):
     """
 
     def __init__(self, port: str, *, baudrate: int = 57600, timeout_s: float = 1.0) -> None:
-        self._link = SerialLink(port, baudrate=baudrate, timeout_s=timeout_s, device=DEVICE)
+        self._link = SerialLink(port, baudrate=baudrate, timeout_s=timeout_s, device=DEVICE,
+                                handshake=self._handshake)
         self._channels: tuple[str, ...] | None = None
 
     def open(self) -> None:
         """Connect, check it is a pE controller and learn its channels; stays closed if it does not answer."""
-        if self._link.is_open and self._channels is not None:
-            return
         self._link.open()
-        try:
-            model = self.request("XMODEL")
-            if not model.startswith("XMODEL:"):
-                raise ProtocolError(f"not a pE controller: {model!r}", device=DEVICE, command="XMODEL")
-            self._channels = tuple(self._status("CSS?"))
-        except BaseException:
-            self._link.close()
-            raise
+
+    def _handshake(self) -> None:
+        model = self.request("XMODEL")
+        if not model.startswith("XMODEL:"):
+            raise ProtocolError(f"not a pE controller: {model!r}", device=DEVICE, command="XMODEL")
+        self._channels = tuple(self._status("CSS?"))
 
     def close(self) -> None:
         self._link.close()

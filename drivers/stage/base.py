@@ -10,6 +10,8 @@ from __future__ import annotations
 import abc
 from dataclasses import dataclass
 
+from drivers.serial_link import Reconnectable
+
 
 @dataclass(frozen=True)
 class StageStatus:
@@ -25,7 +27,7 @@ class StageStatus:
     travel_um: tuple[float, float]
 
 
-class Stage(abc.ABC):
+class Stage(Reconnectable, abc.ABC):
     """One motorized axis.
 
     Implementations: :class:`drivers.stage.gcs.GcsStage` (serial, PI GCS subset) and

@@ -5,7 +5,9 @@ have no answer are each followed by ``ERR?`` inside the same locked exchange, so
 :class:`~drivers.errors.ControllerError` naming the command that caused it, and a stop sent from another thread
 cannot read (and clear) an error meant for a move.
 
-The driver does not reconnect by itself (see :mod:`drivers.serial_link`); after a fault, ``close(); open()``.
+After a lost link, :meth:`GcsStage.reconnect` connects again (see :mod:`drivers.serial_link`): it re-reads the
+travel range and sets the velocity this driver set before, since a power-cycled controller forgets it. It does not
+reference the axis (that moves it): a restarted controller reports ``referenced`` false until it is homed.
 """
 
 from __future__ import annotations
@@ -50,31 +52,31 @@ class GcsStage(Stage):
         self._config_limits = check_soft_limits(min_um, max_um)
         if not poll_s > 0:
             raise ValueError(f"stage: poll_s must be positive, got {poll_s!r}")
-        self._link = SerialLink(port, baudrate=baudrate, timeout_s=timeout_s, device=DEVICE)
+        self._link = SerialLink(port, baudrate=baudrate, timeout_s=timeout_s, device=DEVICE,
+                                handshake=self._handshake)
         self._limits_um: tuple[float, float] | None = None
+        self._velocity_set_um_s: float | None = None
         self._poll_s = poll_s
 
     # -- connection ------------------------------------------------------------------------------------------
     def open(self) -> None:
         """Connect and read the travel range; raises (and stays closed) if the controller does not answer."""
-        if self._link.is_open and self._limits_um is not None:
-            return
         self._link.open()
-        try:
-            # Read even when both limits are configured: it proves the controller answers.
-            controller = (self._read_mm("TMN?") * 1000.0, self._read_mm("TMX?") * 1000.0)
-        except BaseException:
-            self._link.close()
-            raise
+
+    def _handshake(self) -> None:
+        # Read even when both limits are configured: it proves the controller answers.
+        controller = (self._read_mm("TMN?") * 1000.0, self._read_mm("TMX?") * 1000.0)
         low, high = (mine if mine is not None else theirs for mine, theirs in zip(self._config_limits, controller))
         if low >= high:
-            self._link.close()
             raise ValueError(f"stage: travel limits {low} .. {high} µm are empty (check min_um / max_um)")
         self._limits_um = (low, high)
+        if self._velocity_set_um_s is not None:
+            self.command(f"VEL 1 {self._velocity_set_um_s / 1000.0:.6f}")
 
     def close(self) -> None:
         self._link.close()
         self._limits_um = None
+        self._velocity_set_um_s = None
 
     # -- protocol --------------------------------------------------------------------------------------------
     def query(self, command: str) -> list[str]:
@@ -240,4 +242,5 @@ class GcsStage(Stage):
     def set_velocity_um_s(self, velocity_um_s: float) -> None:
         velocity_um_s = check_velocity(velocity_um_s)
         self.command(f"VEL 1 {velocity_um_s / 1000.0:.6f}")
+        self._velocity_set_um_s = velocity_um_s
 

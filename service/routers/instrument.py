@@ -1,4 +1,4 @@
-"""Direct control of the head: status, stage, light, camera snapshot, emergency stop."""
+"""Direct control of the head: status, stage, light, camera snapshot, reconnection, software stop."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from service.store import KeyRecord
 
 router = APIRouter(prefix="/instrument", tags=["instrument"])
 config_router = APIRouter(tags=["configuration"])
-_DIRECT = error_responses(401, 403, 409, 422, 503)
+_DIRECT = error_responses(401, 403, 409, 422, 502, 503, 504)
 _STOP_THREAD = ThreadPoolExecutor(max_workers=1, thread_name_prefix="omm3d-stop")
 DIRECT_OWNER = "api"
 """The hardware's owner during a direct command (jobs own it under their id)."""
@@ -36,6 +36,11 @@ def status_of(instrument: Instrument) -> InstrumentStatus:
                             optics_kind=instrument.config.optics.kind)
 
 
+def _direct_wait_s(instrument: Instrument) -> float:
+    # Free counts as "a direct command may be taking it": refusing then lost races between two direct commands.
+    return DIRECT_QUEUE_S if instrument.owner in (None, DIRECT_OWNER) else 0.0
+
+
 @contextmanager
 def _direct(instrument: Instrument) -> Iterator[Instrument]:
     """Hold the hardware for one direct command: 409 while a job owns it, 503 while the emergency stop is latched.
@@ -45,9 +50,7 @@ def _direct(instrument: Instrument) -> Iterator[Instrument]:
     that takes the hardware in the instant between the look and the wait is refused after the wait).
     The light and stage stay as the command leaves them (``safe_on_exit=False``): the operator has just set them.
     """
-    # Free counts as "a direct command may be taking it": refusing then lost races between two direct commands.
-    wait_s = DIRECT_QUEUE_S if instrument.owner in (None, DIRECT_OWNER) else 0.0
-    with instrument.session(DIRECT_OWNER, wait_s, safe_on_exit=False) as head:
+    with instrument.session(DIRECT_OWNER, _direct_wait_s(instrument), safe_on_exit=False) as head:
         yield head
 
 
@@ -114,6 +117,19 @@ def snapshot(
         raise ApiError(500, "the frame could not be encoded as PNG")
     return Response(png.tobytes(), media_type="image/png",
                     headers={"X-Frame-Id": str(frame.frame_id), "X-Exposure-Us": f"{frame.exposure_us:g}"})
+
+
+@router.post("/reconnect", response_model=InstrumentStatus, summary="Reconnect lost stage and light controllers",
+             responses=error_responses(401, 403, 409, 502, 504))
+def reconnect(_: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
+    """Open the link to every controller whose link was lost again, now, and repeat its handshake (a status read
+    also tries, at most every few seconds; a job or command tries when it starts). 502 naming the devices still
+    lost, with why; 409 while a job holds the hardware. Nothing moves: a controller that was restarted reports the
+    stage unreferenced until it is homed (a Z-sweep homes it, with a warning)."""
+    still_lost = svc.instrument.reconnect(DIRECT_OWNER, _direct_wait_s(svc.instrument))
+    if still_lost:
+        raise ApiError(502, "; ".join(str(exc) for exc in still_lost.values()))
+    return status_of(svc.instrument)
 
 
 @router.post("/stop", response_model=InstrumentStatus, summary="Software stop (not a hard-wired emergency stop)",

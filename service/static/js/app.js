@@ -111,7 +111,7 @@ async function pollStatus() {
     const status = await getJson("instrument", { timeoutMs: 10000 });
     $("stop-banner").hidden = !status.emergency_stopped;
     $("stop-reason").textContent = status.emergency_stopped
-      ? `Emergency stop latched: ${status.emergency_reason || "no reason given"}. Hardware jobs wait until it is released.`
+      ? `Software stop latched: ${status.emergency_reason || "no reason given"}. Hardware jobs wait until it is released.`
       : "";
     if (current && current.onStatus) current.onStatus(status);
   } catch (err) {
@@ -128,7 +128,7 @@ export function refreshStatus() {
 async function emergencyStop() {
   try {
     await postJson("instrument/stop", { reason: ESTOP_REASON }, { timeoutMs: 5000 });
-    notify("Emergency stop pressed: stage stopped, light off, the running job is aborted.", "error");
+    notify("Software stop pressed: stage stopped, light off, the running job is aborted.", "error");
   } catch (err) {
     report(err);
   }
@@ -138,7 +138,7 @@ async function emergencyStop() {
 async function releaseStop() {
   try {
     await postJson("instrument/reset", {});
-    notify("Emergency stop released.");
+    notify("Software stop released.");
   } catch (err) {
     report(err);
   }

@@ -1,0 +1,165 @@
+"""A lost stage or LED controller comes back (issue 18 row 5): the emulators on real TCP sockets, killed and started
+again on the same port, as a controller behind an Ethernet-serial converter is power-cycled.
+
+The sweep that was running when the stage went fails loudly (raw data kept, light off); afterwards status shows the
+device lost, commands fail naming it, and once the controller is back the next job succeeds without a restart of
+the service. The driver's reconnection back-off is bounded, and an outage is logged once, not once per attempt.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import signal
+import subprocess
+import sys
+import time
+from types import SimpleNamespace
+
+import pytest
+
+from drivers.emulation import EmulatorServer, make_emulator
+from drivers.errors import ConnectionLost, NotConnected
+from drivers.serial_link import RECONNECT_FIRST_S, RECONNECT_MAX_S
+from drivers.stage.gcs import GcsStage
+from service.client import Client
+from tests.test_api_support import REPO, ServerProcess, free_port, wait_for, write_config
+
+
+class StageProcess:
+    """``omm3d emulate stage --tcp PORT`` in a child process, so that it can be killed with SIGKILL."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.url = f"socket://127.0.0.1:{port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> "StageProcess":
+        code = f"from drivers.emulation import serve; serve('stage', pty=False, tcp_port={self.port})"
+        self.proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()  # printed once it listens
+        assert line.startswith("stage emulator: socket://"), line
+        return self
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def head(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reconnect")
+    stage = StageProcess(free_port()).start()
+    light = EmulatorServer(make_emulator("light"), tcp_port=0).start()
+    config = write_config(root / "head.toml", "step", 30.0, stage=f'backend = "gcs"\nport = "{stage.url}"',
+                          light=f'backend = "pe"\nport = "{light.url}"')
+    parts = SimpleNamespace(server=ServerProcess(root / "data", config).start(), stage=stage, light=light)
+    try:
+        yield parts  # a test that restarts the light emulator puts the new one here
+    finally:
+        parts.server.stop()
+        parts.stage.kill()
+        parts.light.stop()
+
+
+def _log_lines(server: ServerProcess, pattern: str) -> list[str]:
+    return [line for line in server.output if re.search(pattern, line)]
+
+
+def test_a_killed_stage_fails_its_sweep_and_the_next_job_after_its_return_succeeds(head):
+    server, stage, light = head.server, head.stage, head.light
+    with Client(server.url, server.key) as client, server.http() as http:
+        job = client.submit({"kind": "zsweep", "z_um": {"start": 0, "stop": 300, "step": 1}, "light": {"A": 70}})
+        # Polled; the timeouts are for a loaded 2-core machine (the sweep homes and acquires in seconds).
+        wait_for(lambda: client.job(job.id).progress.done >= 3, 120, "the sweep to acquire over TCP")
+        stage.kill()
+        failed = wait_for(lambda: (j := client.job(job.id)).state != "running" and j, 60, "the job to fail")
+        assert failed.state == "failed"
+        assert failed.error.startswith(f"stage: link to {stage.url} lost: "), failed.error
+        assert "slices were acquired and are kept as raw data" in failed.error
+        raw = server.data_dir / "jobs" / job.id / "raw"
+        kept = json.loads((raw / "acquisition.json").read_text())["slices"]
+        assert len(kept) >= 3 and all((raw / s["file"]).exists() for s in kept)
+        assert not any(ch.on for ch in light.emulator.model.status().values())  # the light is off
+
+        health = http.get("/api/v1/instrument").json()["health"]
+        assert health["light"] == {"ok": True, "message": "", "connected": True, "lost_since": None,
+                                   "reconnect_attempts": 0, "retry_in_s": 0.0}
+        lost = health["stage"]
+        assert not lost["ok"] and not lost["connected"] and lost["lost_since"] <= time.time()
+        assert 0 <= lost["retry_in_s"] <= RECONNECT_MAX_S
+        moved = http.post("/api/v1/instrument/stage/move", json={"z_um": 10})
+        assert moved.status_code == 502 and f"stage: link to {stage.url} lost" in moved.json()["detail"]
+        refused = http.post("/api/v1/instrument/reconnect")
+        assert refused.status_code == 502
+        assert re.fullmatch(rf"stage: link to {stage.url} lost [\d.]+ s ago; reconnection attempt \d+ failed: "
+                            rf"cannot open {stage.url}: .*Connection refused.* \(command 'reconnect'\)",
+                            refused.json()["detail"]), refused.json()["detail"]
+
+        stage.start()  # a fresh controller on the same port: unreferenced, default velocity
+        again = client.submit({"kind": "zsweep", "z_um": {"start": -10, "stop": 40, "step": 5}, "light": {"A": 70}})
+        done = wait_for(lambda: (j := client.job(again.id)).state not in ("queued", "running") and j, 120,
+                        "the next job to end")
+        assert done.state == "succeeded", done.error
+        assert "the stage was not referenced; it was homed before the acquisition" in done.warnings
+        status = http.get("/api/v1/instrument").json()
+        assert all(h["ok"] and h["connected"] for h in status["health"].values()), status["health"]
+        assert status["stage"]["referenced"] and status["stage"]["velocity_um_s"] == pytest.approx(5000.0)
+    # One line when the outage began and one when it ended, however many attempts were made in between.
+    assert len(_log_lines(server, rf"omm3d\.devices: stage: link to {stage.url} lost")) == 1, server.log()
+    assert len(_log_lines(server, r"omm3d\.devices: stage: reconnected to ")) == 1, server.log()
+
+
+def test_the_operator_reconnects_a_restarted_light_controller(head):
+    server, light = head.server, head.light
+    port = int(light.url.rsplit(":", 1)[1])
+    with server.http() as http:
+        assert http.post("/api/v1/instrument/light", json={"channels": {"B": 40}}).status_code == 200
+        light.stop()
+        health = wait_for(lambda: not (h := http.get("/api/v1/instrument").json()["health"]["light"])["connected"]
+                          and h, 30, "the status to show the light lost")
+        assert health["message"].startswith(f"light: link to {light.url} lost")
+        head.light = restarted = EmulatorServer(make_emulator("light"), tcp_port=port).start()
+        answer = http.post("/api/v1/instrument/reconnect")
+        assert answer.status_code == 200, answer.text
+        assert answer.json()["health"]["light"]["connected"]
+        # A restarted controller has every LED off; the driver learnt its channels again and drives it.
+        assert answer.json()["light"]["B"] == {"on": False, "intensity_pct": 0.0}
+        assert http.post("/api/v1/instrument/light", json={"channels": {"B": 40}}).status_code == 200
+        assert restarted.emulator.model.status()["B"].on
+
+
+def test_reconnection_backs_off_and_restores_the_velocity(caplog):
+    port = free_port()
+    server = EmulatorServer(make_emulator("stage"), tcp_port=port).start()
+    stage = GcsStage(f"socket://127.0.0.1:{port}", timeout_s=0.5)
+    caplog.set_level(logging.DEBUG, logger="omm3d.devices")
+    try:
+        stage.open()
+        stage.set_velocity_um_s(1234.0)
+        server.stop()
+        with pytest.raises(ConnectionLost, match="link to .* lost"):
+            for _ in range(3):  # the first write may still be accepted by the socket; its answer never comes
+                stage.position_um()
+        # A status poll as fast as it can go for 1.2 s: attempts at 0, 0.25 and 0.75 s, the next not before 1.75.
+        deadline = time.monotonic() + 1.2
+        while time.monotonic() < deadline:
+            with pytest.raises(ConnectionLost):
+                stage.reconnect(wait_for_backoff=True)
+        state = stage.connection()
+        assert 2 <= state.attempts <= 3 and not state.connected  # 2: the loop was starved by a loaded machine
+        assert 0 < state.retry_in_s <= RECONNECT_FIRST_S * 2 ** (state.attempts - 1)
+        with pytest.raises(NotConnected, match="not reconnected yet .*Connection refused"):
+            stage.move_to(10.0)
+        server = EmulatorServer(make_emulator("stage"), tcp_port=port).start()
+        stage.reconnect()  # an operator's attempt does not wait for the back-off
+        assert stage.connection().connected and stage.velocity_um_s() == pytest.approx(1234.0)
+        assert not stage.is_referenced()  # restarted: homing is left to the job or the operator
+    finally:
+        stage.close()
+        server.stop()
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 2 and "lost" in warnings[0], warnings
+    assert re.fullmatch(r"stage: reconnected to socket://\S+ after [\d.]+ s \(\d failed attempts\)", warnings[1])
