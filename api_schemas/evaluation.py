@@ -8,9 +8,11 @@ union discriminated on ``shape``. docs/evaluation.md describes each step and par
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, Field, StrictBool, ValidationError, model_validator
+from pydantic import (AfterValidator, Field, StrictBool, ValidationError, ValidationInfo, field_validator,
+                      model_validator)
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from api_schemas.common import Model
@@ -224,3 +226,55 @@ class Evaluation(Model):
 
     characteristics: list[Characteristic]
     verdict: Verdict
+
+
+class EvaluationPlan(Model):
+    """Evaluation steps and the tolerances that judge their characteristics."""
+
+    evaluation: EvaluationSteps = Field(min_length=1, max_length=64,
+                                        description="Evaluation steps on the height map, in order; ids unique.")
+    tolerances: dict[str, Tolerance] = Field(
+        default_factory=dict, description="Per characteristic name (`STEP_ID.NAME`, e.g. `pad.height`): nominal, "
+                                          "limits, unit.")
+
+    @field_validator("tolerances")
+    @classmethod
+    def _tolerances_name_steps(cls, value: dict[str, Tolerance], info: ValidationInfo) -> dict[str, Tolerance]:
+        # A characteristic is named STEP_ID.NAME: a tolerance whose prefix is no step's id is a typo that would
+        # only ever be judged not evaluable. (Whether the step makes NAME is the evaluation's to say, at run time.)
+        steps = [step.id for step in info.data.get("evaluation") or ()]
+        for name in value:
+            if steps and name.split(".", 1)[0] not in steps:
+                raise ValueError(f"{name!r} names no evaluation step: characteristics are STEP_ID.NAME and the "
+                                 f"step ids are {', '.join(repr(s) for s in steps)}")
+        return value
+
+
+NOTE_PATTERN = r"^[^\x00-\x1f\x7f\u202a-\u202e\u2066-\u2069]*$"
+"""Free text without control characters or bidirectional overrides (which could make a note read otherwise in a
+log or a report than it is stored)."""
+
+
+class JobEvaluationCreate(EvaluationPlan):
+    """``POST /api/v1/jobs/{id}/evaluations``: evaluate a finished job's height map again, and keep the result."""
+
+    note: str = Field("", max_length=500, pattern=NOTE_PATTERN,
+                      description="Why, for people (\"step A/B from the dashboard\").")
+
+
+class JobEvaluation(EvaluationPlan):
+    """One kept evaluation of a job's height map."""
+
+    id: int = Field(description="Number of the evaluation within its job, from 1.")
+    job: str
+    note: str
+    created_at: datetime = Field(description="When it was made, UTC.")
+    created_by: str = Field(description="The API key that made it: `KEY_ID (label)`.")
+    characteristics: list[Characteristic]
+    verdict: Verdict | None = Field(description="Overall verdict; None when no tolerance was given.")
+    height_map: dict[str, Any] = Field(description="What was evaluated: shape, `px_um`, valid points, uncertainty.")
+    url: str
+
+
+class JobEvaluationList(Model):
+    items: list[JobEvaluation]

@@ -9,40 +9,26 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Union
 
-from pydantic import Field, ValidationInfo, field_validator
+from pydantic import Field, field_validator
 
 from api_schemas.common import Model
-from api_schemas.evaluation import EvaluationSteps, Tolerance
+from api_schemas.evaluation import EvaluationPlan, Tolerance
 from api_schemas.jobs import PROGRAM_NAME_PATTERN, BurstSpec, ProgramRunFields, SnapshotSpec, ZSweepSpec
 
 Acquisition = Annotated[Union[ZSweepSpec, SnapshotSpec, BurstSpec], Field(discriminator="kind")]
 """What a program acquires, with its processing options: a job spec of one of these kinds."""
 
 
-class ProgramDefinition(Model):
+class ProgramDefinition(EvaluationPlan):
     """The content of one program version (what its hash covers)."""
 
     description: str = Field("", max_length=500, description="What the program measures, for people.")
     acquisition: Acquisition = Field(description="A `zsweep`, `snapshot` or `burst` job spec (its `processing` "
                                                  "options included); a run on an upload takes only its "
                                                  "`outputs` and `processing`.")
-    evaluation: EvaluationSteps = Field(min_length=1, max_length=64,
-                                        description="Evaluation steps on the height map, in order; ids unique.")
     tolerances: dict[str, Tolerance] = Field(
         min_length=1, description="Per characteristic name (`STEP_ID.NAME`, e.g. `pad.height`): nominal, limits, "
                                   "unit. At least one: a program without a tolerance could only ever say ok.")
-
-    @field_validator("tolerances")
-    @classmethod
-    def _tolerances_name_steps(cls, value: dict[str, Tolerance], info: ValidationInfo) -> dict[str, Tolerance]:
-        # A characteristic is named STEP_ID.NAME: a tolerance whose prefix is no step's id is a typo that would
-        # only ever be judged not evaluable. (Whether the step makes NAME is the evaluation's to say, at run time.)
-        steps = [step.id for step in info.data.get("evaluation") or ()]
-        for name in value:
-            if steps and name.split(".", 1)[0] not in steps:
-                raise ValueError(f"{name!r} names no evaluation step: characteristics are STEP_ID.NAME and the "
-                                 f"step ids are {', '.join(repr(s) for s in steps)}")
-        return value
 
     @field_validator("acquisition")
     @classmethod

@@ -7,17 +7,19 @@ from pathlib import Path
 from typing import AsyncIterator
 
 from fastapi import FastAPI
+from fastapi.responses import RedirectResponse
 from fastapi_offline import FastAPIOffline
 
 from drivers.instrument import Instrument
-from service import dashboard, errors, programs
+from service import dashboard, errors, executor, programs
+from service import opcua
 from service.deps import Service
 from service.events import EventBus
 from service.files import DataDir
 from service.limits import DEFAULT_MAX_JSON_BYTES, FailureThrottle, RequestGate
-from service.queue import JobQueue
+from service.queue import JobQueue, configured_lanes
 from service.stacks import DEFAULT_MAX_STACK_PIXELS
-from service.routers import calibrations, health, jobs, keys, uploads
+from service.routers import calibrations, evaluations, health, jobs, keys, uploads
 from service.routers import programs as program_routes
 from service.routers import instrument as instrument_routes
 from service.store import Store
@@ -44,16 +46,19 @@ Acquisition and measurement service of an omm3d optical 3D measuring head.
 
 def create_app(instrument: Instrument, data_dir: str | Path, *,
                max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, max_json_bytes: int = DEFAULT_MAX_JSON_BYTES,
-               max_stack_pixels: int = DEFAULT_MAX_STACK_PIXELS, throttle: FailureThrottle | None = None) -> FastAPI:
+               max_stack_pixels: int = DEFAULT_MAX_STACK_PIXELS, throttle: FailureThrottle | None = None,
+               http_url: str | None = None) -> FastAPI:
     """The application for ``instrument`` (opened on start-up, closed on shutdown) and ``data_dir``.
 
     ``max_upload_bytes`` caps an upload's request, ``max_json_bytes`` every other request's body,
     ``max_stack_pixels`` what an uploaded stack may decode to (:func:`service.stacks.inspect_stack`); ``throttle``
-    decides how many failed authentications a client may make (:class:`service.limits.FailureThrottle`)."""
-    store = Store(data_dir)
+    decides how many failed authentications a client may make (:class:`service.limits.FailureThrottle`);
+    ``http_url`` is where the HTTP API is served, for the file URLs the OPC UA server hands out (docs/opcua.md)."""
+    jobstore = instrument.config.jobstore
+    store = Store.configured(data_dir, jobstore)
     data = DataDir(data_dir)
     bus = EventBus()
-    job_queue = JobQueue(store, data, instrument, bus)
+    job_queue = JobQueue(store, data, instrument, bus, lanes=configured_lanes(jobstore), lease_s=jobstore.lease_s)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -61,9 +66,11 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
         programs.load_files(store, data.root)
         job_queue.start()
         try:
-            yield
+            with opcua.serving(app.state.service, http_url):  # when the instrument's [opcua] enables it
+                yield
         finally:
             job_queue.stop()
+            executor.close_all()
             instrument.close()
             store.close()
 
@@ -75,9 +82,15 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
     app.state.service = Service(store=store, data=data, instrument=instrument, bus=bus, queue=job_queue,
                                 max_upload_bytes=max_upload_bytes, max_stack_pixels=max_stack_pixels)
     errors.install(app)
-    for module in (health, jobs, program_routes, uploads, instrument_routes, keys, calibrations):
+    for module in (health, jobs, evaluations, program_routes, uploads, instrument_routes, keys, calibrations):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(instrument_routes.config_router, prefix=API_PREFIX)
+
+    # Where generators and API tools look first; the document itself lives with the API it describes.
+    @app.get("/openapi.json", include_in_schema=False)
+    async def openapi_document() -> RedirectResponse:
+        return RedirectResponse(app.openapi_url, status_code=308)
+
     app.add_middleware(RequestGate, store=store, prefix=f"{API_PREFIX}/",
                        public=(f"{API_PREFIX}/health", f"{API_PREFIX}/openapi.json"),
                        upload_prefix=f"{API_PREFIX}/uploads", max_upload_bytes=max_upload_bytes,

@@ -23,6 +23,7 @@ import httpx
 from pydantic import BaseModel, TypeAdapter
 
 from api_schemas import ApiKey, InstrumentStatus, Job, JobEvent, JobPage, JobSpec, NewApiKey, ResultList, Upload
+from api_schemas.evaluation import JobEvaluation, JobEvaluationCreate, JobEvaluationList
 from api_schemas.programs import Program, ProgramCreate, ProgramDefinition, ProgramList, ProgramRun
 
 _SPEC = TypeAdapter(JobSpec)
@@ -170,6 +171,18 @@ class Client:
 
     def download_all(self, job_id: str, out_dir: str | Path) -> list[Path]:
         return [self.download(job_id, r.name, Path(out_dir) / r.name) for r in self.results(job_id).items]
+
+    def evaluate_job(self, job_id: str, evaluation: list[dict], *, tolerances: dict | None = None,
+                     note: str = "") -> JobEvaluation:
+        """Evaluate a finished job's height map again with ``evaluation`` steps (and ``tolerances``); the service
+        keeps the result with the job."""
+        body = JobEvaluationCreate.model_validate({"evaluation": evaluation, "tolerances": tolerances or {},
+                                                   "note": note})
+        return self._model(JobEvaluation, "POST", f"/jobs/{job_id}/evaluations", json=body.model_dump(mode="json"))
+
+    def evaluations(self, job_id: str) -> list[JobEvaluation]:
+        """The job's kept evaluations, oldest first."""
+        return self._model(JobEvaluationList, "GET", f"/jobs/{job_id}/evaluations").items
 
     # -- programs --------------------------------------------------------------------------------------------
     def programs(self) -> ProgramList:

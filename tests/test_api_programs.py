@@ -404,3 +404,83 @@ def test_client_side_validation_stops_a_bad_definition_before_it_is_sent(client)
         client.put_program("bad", _definition(tolerances={}))
     with pytest.raises(ApiError, match="404"):
         client.program("bad")
+
+
+# -- a finished job evaluated again (the dashboard's saved step measurement) ----------------------------------------
+
+def _strip(row: float, x0: float, x1: float, half_width_px: float = 1.5) -> dict:
+    """A thin polygon along a horizontal profile line, as the dashboard sends a level it picked on the profile."""
+    return {"shape": "polygon", "unit": "px", "points": [[x0, row - half_width_px], [x1, row - half_width_px],
+                                                        [x1, row + half_width_px], [x0, row + half_width_px]]}
+
+
+def test_a_finished_run_evaluated_again_is_kept_with_who_and_when(client, first_run):
+    program = _definition()
+    tight = _tolerance(30.5, 31.0)
+    saved = client.evaluate_job(first_run.id, program["evaluation"], tolerances=tight, note="re-judged, tight")
+    [height] = saved.characteristics
+    [original] = first_run.characteristics
+    # The same float32 heights and uncertainties, read back from depth.x3p (float64) and uncertainty.tiff
+    # (float32): the fit gives the same number to float64 rounding.
+    assert height.value == pytest.approx(original.value, rel=1e-9)
+    assert height.uncertainty == pytest.approx(original.uncertainty, rel=1e-9)
+    assert (height.verdict, saved.verdict) == ("nok", "nok")  # 30.5..31.0 excludes the step, as in the program
+    assert saved.id == 1 and saved.job == first_run.id and saved.note == "re-judged, tight"
+    assert saved.created_by == f"{client.me().id} (startup)"
+    assert saved.height_map["uncertainty"] == "per point, from the focus curves"
+    assert [e.model_dump() for e in client.evaluations(first_run.id)] == [saved.model_dump()]
+    assert client.job(first_run.id).verdict == "ok"  # the run's own verdict stands
+
+
+def test_a_profile_step_saved_as_the_dashboard_does_is_the_step_height(client, first_run, truth_um):
+    # Level A on the base and B on the top along row 60, 3 px wide strips as the dashboard sends them.
+    steps = [{"id": "ab", "kind": "step_height", "reference": _strip(60, 5, 65), "measure": _strip(60, 95, 155)}]
+    saved = client.evaluate_job(first_run.id, steps, note="step A/B from the dashboard")
+    [height] = saved.characteristics
+    assert saved.verdict is None and height.verdict is None  # no tolerance: nothing judged
+    # The issue's 1 % step-height goal, here on 2 x 180 points instead of the program's 2 x 6000.
+    assert abs(height.value - truth_um) / truth_um < 0.01
+    assert height.valid_points > 300 and height.settings["reference"]["shape"] == "polygon"
+    assert [e.id for e in client.evaluations(first_run.id)][-1] == saved.id
+
+
+def test_evaluating_again_refuses_what_cannot_be_evaluated(client, server, first_run):
+    client.put_program("step-height-mm", _definition(tolerances={"step.height": {"nominal": 0.03, "lower": 0.0297,
+                                                                                 "upper": 0.0303, "unit": "mm"}}))
+    failed = client.wait(client.run_program("step-height-mm", "4717").id)  # the unit mismatch fails the run
+    assert failed.state == "failed"
+    step = _definition()["evaluation"]
+    overlapping = [{**step[0], "measure": step[0]["reference"]}]
+    viewer = client.create_key("viewer", "evaluation reader").key
+    cases = [
+        (server.key, failed.id, {"evaluation": step}, 409,
+         f"job_id: job {failed.id} has failed, not succeeded: there is no height map to evaluate"),
+        (server.key, "j_000000000000", {"evaluation": step}, 404, "job_id: no job 'j_000000000000'"),
+        (server.key, first_run.id, {"evaluation": overlapping}, 422,
+         "evaluation[0].measure: overlaps the reference region by 6000 points"),
+        (server.key, first_run.id, {"evaluation": step, "note": "evil \u202e txt"}, 422, None),
+        (server.key, first_run.id, {"evaluation": step, "tolerances": {"typo.height": _tolerance(1, 2)["step.height"]}},
+         422, None),
+        (viewer, first_run.id, {"evaluation": step}, 403, None),
+    ]
+    before = len(client.evaluations(first_run.id))
+    for key, job_id, body, status, detail in cases:
+        with server.http(key) as http:
+            answer = http.post(f"/api/v1/jobs/{job_id}/evaluations", json=body)
+        assert answer.status_code == status, (body, answer.text)
+        if detail is not None:
+            assert answer.json()["detail"] == detail
+    fields = {}
+    with server.http() as http:
+        for name, body in (("note", cases[3][2]), ("tolerances", cases[4][2])):
+            fields[name] = http.post(f"/api/v1/jobs/{first_run.id}/evaluations", json=body).json()["errors"][0]["field"]
+    assert fields["note"] == "note" and fields["tolerances"].startswith("tolerances")
+    assert len(client.evaluations(first_run.id)) == before  # nothing kept from a refused request
+
+
+def test_openapi_json_at_the_root_redirects_to_the_api_document(server):
+    with server.http() as http:
+        answer = http.get("/openapi.json")
+        assert answer.status_code == 308 and answer.headers["location"] == "/api/v1/openapi.json"
+        document = http.get("/openapi.json", follow_redirects=True).json()
+    assert "/api/v1/jobs/{job_id}/evaluations" in document["paths"]

@@ -166,7 +166,7 @@ def test_height_under_the_cursor_matches_the_ground_truth(results_page, depth_um
     shot(driver, "results-1366x768")
 
 
-def test_profile_across_the_step_reads_the_step_height(results_page, depth_um, truth_um):
+def test_profile_across_the_step_reads_the_step_height_and_saves_it(results_page, depth_um, truth_um, api, measured):
     driver = results_page
     overlay = el(driver, "#depth-overlay")
     height, width = depth_um.shape
@@ -193,6 +193,20 @@ def test_profile_across_the_step_reads_the_step_height(results_page, depth_um, t
     assert abs(step - STEP_UM) < 0.03 * STEP_UM, text
     assert step == pytest.approx(level_b - level_a, abs=0.011)
     shot(driver, "results-profile-1366x768")
+
+    # Saved with the job: the service fits the two strips together and keeps who saved it.
+    el(driver, "#step-save").click()
+    cells = until(driver, lambda d: [c.text for c in els(d, "#saved-evaluations tbody tr:last-child td")] or None,
+                  what="the saved measurement")
+    [saved] = api.get(f"/api/v1/jobs/{measured['id']}/evaluations").json()["items"][-1:]
+    [height] = saved["characteristics"]
+    assert saved["note"] == "step A/B from the dashboard" and saved["created_by"].endswith("(dashboard operator)")
+    assert [r["shape"] for r in (height["settings"]["reference"], height["settings"]["measure"])] == ["polygon"] * 2
+    # The strips lie on the levels picked (3 px wide, about 55 px long each): the fit's step is within the 3 %
+    # the median readout is held to, and each strip holds the valid points of its stretch of the line.
+    assert abs(height["value"] - STEP_UM) < 0.03 * STEP_UM and height["valid_points"] >= 2 * 3 * 15
+    assert cells[0] == str(saved["id"]) and cells[2] == saved["created_by"] and cells[3] == saved["note"]
+    assert cells[4].startswith("step.height ") and cells[4].endswith(" µm") and "±" in cells[4]
 
 
 def test_result_page_shows_image_cloud_report_and_downloads(results_page, api, measured):

@@ -8,18 +8,16 @@ characteristic that cannot be evaluated (too few valid points, NaN) is ``not_eva
 
 from __future__ import annotations
 
-import math
 from datetime import datetime, timezone
 from typing import TYPE_CHECKING
 
-import numpy as np
 from pydantic import BaseModel
 
 from api_schemas.jobs import BurstSpec, ProcessSpec, ProgramSpec
 from api_schemas.programs import ProgramDefinition
-from processing.evaluation import evaluate, judge
 from processing.x3p import read_x3p
 from service.errors import ApiError
+from service.evaluations import evaluate_height_map, square_pixels, summary
 from service.files import write_json
 from service.kinds.common import Admitted, JobKind, prepare
 from service.kinds.frames import BURST, SNAPSHOT
@@ -115,34 +113,29 @@ def run(queue: "JobQueue", context: "JobContext", spec: ProgramSpec) -> None:
         return
     surface = read_x3p(queue.data.upload_stack(upload.id, upload.format))
     prepare(queue, context, surface.px_um)
-    if not math.isclose(surface.px_um, surface.py_um, rel_tol=1e-6):
-        context.finish("failed", f"the height map's spacing differs along x ({surface.px_um:g} µm) and y "
-                                 f"({surface.py_um:g} µm); the evaluation steps need square pixels")
+    try:
+        height_map = square_pixels(surface)
+    except ValueError as exc:
+        context.finish("failed", str(exc))
         return
-    context.succeed([], HeightMap(surface.height_um, surface.px_um))
+    context.succeed([], height_map)
 
 
 def _evaluate(queue: "JobQueue", context: "JobContext", record: ProgramRecord, definition: ProgramDefinition,
               spec: ProgramSpec, height_map: HeightMap | None) -> list[ResultRecord]:
     if height_map is None:
         raise ValueError("the measurement gave no height map")
-    steps = [step.model_dump(mode="json", exclude_none=True) for step in definition.evaluation]
-    tolerances = {name: tol.model_dump(mode="json") for name, tol in definition.tolerances.items()}
-    measured = evaluate(height_map.depth_um, height_map.px_um, steps, uncertainty_um=height_map.uncertainty_um)
-    characteristics, verdict = judge(measured, tolerances)
-    evaluation = {"verdict": verdict, "characteristics": characteristics}
+    outcome = evaluate_height_map(height_map, definition.evaluation, definition.tolerances)
+    verdict = outcome.verdict
+    evaluation = {"verdict": verdict, "characteristics": outcome.characteristics}
     results = queue.data.results(context.id)
-    valid = np.isfinite(height_map.depth_um)
     write_json(results / CHARACTERISTICS_FILE, {
         "job": context.id, **evaluation,
         "program": {"name": record.name, "version": record.version, "sha256": record.sha256},
         "part_id": spec.part_id, "serial": spec.serial, "context": spec.context,
         "evaluated_at": datetime.now(timezone.utc).isoformat(),
-        "height_map": {"shape": list(height_map.depth_um.shape), "px_um": height_map.px_um,
-                       "valid_points": int(valid.sum()),
-                       "uncertainty": "per point, from the focus curves" if height_map.uncertainty_um is not None
-                       else "none per point: uncertainties from the fits' residuals"},
-        "steps": steps, "tolerances": tolerances,
+        "height_map": summary(height_map),
+        "steps": outcome.steps, "tolerances": outcome.tolerances,
     })
     queue.store.set_evaluation(context.id, evaluation)
     return [result_record(results, context.id, CHARACTERISTICS_FILE,

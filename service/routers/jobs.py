@@ -65,7 +65,7 @@ def job_resource(job: JobRecord) -> Job:
     )
 
 
-def _get(svc: Service, job_id: str) -> JobRecord:
+def job_or_404(svc: Service, job_id: str) -> JobRecord:
     job = svc.store.job(job_id)
     if job is None:
         raise ApiError(404, f"no job {job_id!r}", field="job_id")
@@ -135,14 +135,14 @@ def list_jobs(
 
 @router.get("/{job_id}", response_model=Job, summary="One job", responses=error_responses(401, 404))
 def get_job(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> Job:
-    return job_resource(_get(svc, job_id))
+    return job_resource(job_or_404(svc, job_id))
 
 
 @router.post("/{job_id}/cancel", status_code=202, response_model=Job, summary="Cancel a job",
              responses=error_responses(401, 403, 404, 409))
 def cancel(job_id: str, _: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> Job:
     """A queued job is cancelled at once; a running one stops at its next slice (its raw data is kept)."""
-    job = _get(svc, job_id)
+    job = job_or_404(svc, job_id)
     if JobState(job.state).finished:
         raise ApiError(409, f"job {job_id} has already {job.state}", field="job_id")
     return job_resource(svc.queue.cancel(job_id))
@@ -161,7 +161,7 @@ def _sse(event: dict) -> str:
                        **error_responses(401, 404)})
 async def events(job_id: str, request: Request, _: KeyRecord = Depends(viewer),
                  svc: Service = Depends(service)) -> StreamingResponse:
-    _get(svc, job_id)
+    job_or_404(svc, job_id)
     subscription = svc.bus.subscribe(job_id)
 
     async def stream() -> AsyncIterator[str]:
@@ -187,7 +187,7 @@ async def events(job_id: str, request: Request, _: KeyRecord = Depends(viewer),
 @router.get("/{job_id}/results", response_model=ResultList, summary="The job's result files",
             responses=error_responses(401, 404))
 def results(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> ResultList:
-    _get(svc, job_id)
+    job_or_404(svc, job_id)
     items = [ResultFile(name=r.name, media_type=r.media_type, size_bytes=r.size_bytes, sha256=r.sha256,
                         description=r.description, url=f"/api/v1/jobs/{job_id}/results/{r.name}")
              for r in svc.store.results(job_id)]
@@ -199,7 +199,7 @@ def results(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(
                              "description": "The file; `ETag` is its SHA-256."},
                        **error_responses(401, 404, 422)})
 def download(job_id: str, name: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> FileResponse:
-    _get(svc, job_id)
+    job_or_404(svc, job_id)
     try:
         safe_name(name, what="name")
     except ValueError as exc:

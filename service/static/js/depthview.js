@@ -55,6 +55,7 @@ export class DepthView {
     this.plot = root.querySelector("#profile-plot");
     this.profileReadout = root.querySelector("#profile-readout");
     this.stepReadout = root.querySelector("#step-readout");
+    this.stepSave = root.querySelector("#step-save");
     const sorted = finiteSorted(depth.data);
     this.lo = percentile(sorted, 1);
     this.hi = percentile(sorted, 99);
@@ -349,5 +350,27 @@ export class DepthView {
     const { A, B } = this.levels;
     const step = A && B ? B.heightUm - A.heightUm : NaN;
     this.stepReadout.textContent = (A && B ? `Step height B − A: ${fmt(step)} µm. ` : "") + parts.join("; ");
+    if (this.stepSave) this.stepSave.disabled = !(A && B);
+  }
+
+  // Levels A and B as the evaluation's regions: strips of 2 halfWidthPx across the line, in the map's pixels
+  // (a region's pixel centre lies at its index; the map's pixel col covers col..col + 1 here). null until both
+  // levels are picked.
+  stepRegions(halfWidthPx = 1.5) {
+    const { A, B } = this.levels;
+    if (!this.line || !this.profile || !A || !B) return null;
+    const { p0, p1 } = this.line;
+    const dx = p1.x - p0.x;
+    const dy = p1.y - p0.y;
+    const length = Math.hypot(dx, dy);
+    const totalUm = this.profile.distanceUm.at(-1);
+    const [nx, ny] = [(-dy / length) * halfWidthPx, (dx / length) * halfWidthPx];
+    const at = (d) => [p0.x - 0.5 + (d / totalUm) * dx, p0.y - 0.5 + (d / totalUm) * dy];
+    const strip = (level) => {
+      const [[ax, ay], [bx, by]] = [at(level.lo), at(level.hi)];
+      return { shape: "polygon", unit: "px",
+        points: [[ax + nx, ay + ny], [bx + nx, by + ny], [bx - nx, by - ny], [ax - nx, ay - ny]] };
+    };
+    return { reference: strip(A), measure: strip(B) };
   }
 }

@@ -4,22 +4,12 @@
 
 import { getJson, idempotencyKey, postJson } from "./api.js";
 import { applyRole, clearFieldErrors, report, showFieldErrors } from "./app.js";
-import { number, unitText, verdictBadge } from "./verdicts.js";
+import { number, tableRow, unitText, verdictBadge } from "./verdicts.js";
 
 const $ = (id) => document.getElementById(id);
 const RECENT_RUNS = 10;
 let shown = null; // the program version on show: {name, version, sha256}
 let generation = 0;
-
-function cellRow(values) {
-  const tr = document.createElement("tr");
-  for (const value of values) {
-    const td = document.createElement("td");
-    td.append(value);
-    tr.append(td);
-  }
-  return tr;
-}
 
 function link(hash, text) {
   const a = document.createElement("a");
@@ -99,7 +89,7 @@ async function showList(current) {
   $("programs-list").hidden = false;
   $("program-view").hidden = true;
   $("programs-rows").replaceChildren(...listing.items.map((p) => {
-    const tr = cellRow([link(`#/programs/${p.name}`, p.name), `${p.version}`, p.sha256.slice(0, 12),
+    const tr = tableRow([link(`#/programs/${p.name}`, p.name), `${p.version}`, p.sha256.slice(0, 12),
       acquires(p.definition.acquisition), p.definition.description, link(`#/programs/${p.name}`, "Open")]);
     tr.cells[2].title = p.sha256;
     tr.cells[4].className = "wide";
@@ -128,20 +118,20 @@ async function showProgram(name, version, current) {
 
   $("prog-acquisition").replaceChildren(...[["What", acquires(d.acquisition)],
     ...flatten(d.acquisition).filter(([k]) => k !== "kind")]
-    .map(([k, v]) => { const tr = cellRow([k, v]); tr.dataset.key = k; return tr; }));
+    .map(([k, v]) => { const tr = tableRow([k, v]); tr.dataset.key = k; return tr; }));
   $("prog-steps").tBodies[0].replaceChildren(...d.evaluation.map((step) => {
-    const tr = cellRow([step.id, step.kind, stepSettings(step)]);
+    const tr = tableRow([step.id, step.kind, stepSettings(step)]);
     tr.cells[2].className = "steps-detail";
     tr.dataset.step = step.id;
     return tr;
   }));
   $("prog-tolerances").tBodies[0].replaceChildren(...Object.entries(d.tolerances).map(([characteristic, t]) => {
-    const tr = cellRow([characteristic, number(t.nominal), number(t.lower), number(t.upper), unitText(t.unit)]);
+    const tr = tableRow([characteristic, number(t.nominal), number(t.lower), number(t.upper), unitText(t.unit)]);
     tr.dataset.characteristic = characteristic;
     return tr;
   }));
   $("prog-versions").tBodies[0].replaceChildren(...versions.items.map((v) => {
-    const tr = cellRow([`${v.version}`, new Date(v.created_at).toLocaleString(), v.source, v.sha256.slice(0, 12),
+    const tr = tableRow([`${v.version}`, new Date(v.created_at).toLocaleString(), v.source, v.sha256.slice(0, 12),
       v.version === program.version ? "shown" : link(`#/programs/${name}/${v.version}`, "View")]);
     tr.cells[2].className = "wide";
     tr.cells[3].title = v.sha256;
@@ -150,7 +140,7 @@ async function showProgram(name, version, current) {
     return tr;
   }));
   $("prog-runs").tBodies[0].replaceChildren(...runs.items.map((job) => {
-    const tr = cellRow([link(`#/results/${job.id}`, job.id), job.program ? job.program.serial : "", job.state,
+    const tr = tableRow([link(`#/results/${job.id}`, job.id), job.program ? job.program.serial : "", job.state,
       verdictBadge(job.verdict), link(`#/results/${job.id}`, "Open")]);
     tr.cells[2].className = `state-${job.state}`;
     tr.dataset.job = job.id;

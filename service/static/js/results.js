@@ -2,14 +2,14 @@
 // step height), the all-in-focus image, the point cloud in 3D, a burst's enhanced image and registered offsets, an
 // MLA calibration against the others, the report's numbers and the downloads.
 
-import { getBlob, getBuffer, getJson } from "./api.js";
-import { report } from "./app.js";
+import { getBlob, getBuffer, getJson, postJson } from "./api.js";
+import { report, role } from "./app.js";
 import { CloudView } from "./cloud.js";
 import { DepthView } from "./depthview.js";
 import { readFloatTiff, readPly } from "./formats.js";
 import { drawOffsets } from "./offsets.js";
 import { fmt } from "./plot.js";
-import { partLine, showCharacteristics } from "./verdicts.js";
+import { number, partLine, showCharacteristics, tableRow, unitText } from "./verdicts.js";
 
 const $ = (id) => document.getElementById(id);
 let view = null;
@@ -52,6 +52,10 @@ export async function show([jobId]) {
   $("res-program").hidden = true;
   for (const id of ["aif-image", "enhanced-image"]) $(id).removeAttribute("src");
   $("step-readout").textContent = "";
+  $("step-save").disabled = true;
+  $("step-save").onclick = null;
+  $("saved-evaluations").hidden = true;
+  $("saved-evaluations").tBodies[0].replaceChildren();
   $("cursor-readout").textContent = "Point at the map to read the height; drag to draw a profile line.";
   for (const canvas of page.querySelectorAll("canvas")) canvas.getContext("2d").reset();
   for (const card of page.querySelectorAll("[data-result]")) card.hidden = true;
@@ -93,6 +97,10 @@ export async function show([jobId]) {
         ? readFloatTiff(await getBuffer(`jobs/${jobId}/results/uncertainty.tiff`), "uncertainty.tiff") : null;
       if (!current()) return;
       view = new DepthView(page, depth, pxUm, lightfield ? lightfield.origin_um : [0, 0], uncertainty);
+      $("step-save").onclick = () => saveStep(jobId).catch(report);
+      $("step-save").hidden = role() === "viewer"; // saving is an operator's; a viewer reads what was saved
+      await showSaved(jobId);
+      if (!current()) return;
     }
     if (names.has("enhanced.png")) {
       const image = await getBlob(`jobs/${jobId}/results/enhanced.png`);
@@ -116,6 +124,27 @@ export async function show([jobId]) {
     report(err);
     page.dataset.ready = "error";
   }
+}
+
+// The operator's A/B step, kept with the job: the service evaluates it on depth.x3p (a step_height step on the
+// two picked strips) and answers with the kept record.
+async function saveStep(jobId) {
+  const regions = view && view.stepRegions();
+  if (!regions) return;
+  await postJson(`jobs/${jobId}/evaluations`, {
+    evaluation: [{ id: "step", kind: "step_height", ...regions }], note: "step A/B from the dashboard",
+  });
+  await showSaved(jobId);
+}
+
+async function showSaved(jobId) {
+  const { items } = await getJson(`jobs/${jobId}/evaluations`);
+  const table = $("saved-evaluations");
+  table.hidden = !items.length;
+  table.tBodies[0].replaceChildren(...items.map((e) => tableRow([`${e.id}`, new Date(e.created_at).toLocaleString(),
+    e.created_by, e.note, e.characteristics.map((c) => c.value === null ? `${c.name} not evaluable: ${c.reason}`
+      : `${c.name} ${number(c.value)}${c.uncertainty === null ? "" : ` ± ${number(c.uncertainty)}`} ${unitText(c.unit)}`)
+      .join("; ")])));
 }
 
 function showReport(rep) {

@@ -32,7 +32,8 @@ export function partLine(job) {
   return facts.join(" · ");
 }
 
-function row(values, className) {
+// A table row of one cell per value (text or nodes), with an optional class.
+export function tableRow(values, className) {
   const tr = document.createElement("tr");
   if (className) tr.className = className;
   for (const value of values) {
@@ -60,14 +61,14 @@ export function showCharacteristics(job) {
   }
   const rows = [];
   for (const c of job.characteristics) {
-    const tr = row([c.name, number(c.value), unitText(c.unit), number(c.uncertainty), number(c.nominal),
+    const tr = tableRow([c.name, number(c.value), unitText(c.unit), number(c.uncertainty), number(c.nominal),
       number(c.lower), number(c.upper), verdictBadge(c.verdict)], `verdict-${c.verdict || "none"}`);
     tr.dataset.name = c.name;
     tr.dataset.verdict = c.verdict || "";
     rows.push(tr);
     // Why a value is missing (too few valid points, an undefined parameter): never a silent blank.
     if (c.reason) {
-      const why = row([`${c.value === null ? "Not evaluable" : "Note"}: ${c.reason}`], `reason verdict-${c.verdict || "none"}`);
+      const why = tableRow([`${c.value === null ? "Not evaluable" : "Note"}: ${c.reason}`], `reason verdict-${c.verdict || "none"}`);
       why.cells[0].colSpan = 8;
       why.dataset.reasonFor = c.name;
       rows.push(why);

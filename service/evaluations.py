@@ -1,0 +1,112 @@
+"""Evaluations of a job's height map: the one place where steps and tolerances meet a height map in the service.
+
+A program run evaluates its measurement as it finishes (:mod:`service.kinds.program`); a finished job's height
+map can be evaluated again later, with other steps or tolerances, by ``POST /api/v1/jobs/{id}/evaluations`` — the
+dashboard saves its step measurement that way. Each such evaluation is kept as its own file::
+
+    DATA_DIR/jobs/ID/evaluations/0001.json, 0002.json ...
+
+numbered in the order they were made, never changed afterwards, each naming who made it and when.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import tifffile
+
+from api_schemas.evaluation import EvaluationStep, Tolerance
+from processing.evaluation import evaluate, judge
+from processing.x3p import X3pSurface, read_x3p
+from service.files import DataDir, write_json
+from service.pipeline import HeightMap
+
+HEIGHT_MAP_FILE = "depth.x3p"
+UNCERTAINTY_FILE = "uncertainty.tiff"
+EVALUATIONS_DIR = "evaluations"
+MAX_EVALUATIONS = 9999
+_numbering = threading.Lock()  # two saves of one job must not take the same number
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """Characteristics with their verdicts, the overall verdict, and the steps and tolerances as evaluated."""
+
+    characteristics: list[dict]
+    verdict: str
+    steps: list[dict]
+    tolerances: dict[str, dict]
+
+
+def evaluate_height_map(height_map: HeightMap, steps: Sequence[EvaluationStep],
+                        tolerances: Mapping[str, Tolerance]) -> Outcome:
+    """Run ``steps`` on ``height_map`` and judge them against ``tolerances``; a step that cannot run on this map
+    (a region outside it) raises ``ValueError`` naming the step."""
+    plain_steps = [step.model_dump(mode="json", exclude_none=True) for step in steps]
+    plain_tolerances = {name: tol.model_dump(mode="json") for name, tol in tolerances.items()}
+    measured = evaluate(height_map.depth_um, height_map.px_um, plain_steps, uncertainty_um=height_map.uncertainty_um)
+    characteristics, verdict = judge(measured, plain_tolerances)
+    return Outcome(characteristics, verdict, plain_steps, plain_tolerances)
+
+
+def summary(height_map: HeightMap) -> dict:
+    """What an evaluation was made on, for its record."""
+    return {"shape": list(height_map.depth_um.shape), "px_um": height_map.px_um,
+            "valid_points": int(np.isfinite(height_map.depth_um).sum()),
+            "uncertainty": "per point, from the focus curves" if height_map.uncertainty_um is not None
+            else "none per point: uncertainties from the fits' residuals"}
+
+
+def square_pixels(surface: X3pSurface, uncertainty_um: np.ndarray | None = None) -> HeightMap:
+    """An X3P surface as a height map; ``ValueError`` if its spacing differs along x and y."""
+    if not math.isclose(surface.px_um, surface.py_um, rel_tol=1e-6):
+        raise ValueError(f"the height map's spacing differs along x ({surface.px_um:g} µm) and y "
+                         f"({surface.py_um:g} µm); the evaluation steps need square pixels")
+    return HeightMap(surface.height_um, surface.px_um, uncertainty_um)
+
+
+class NoHeightMap(ValueError):
+    """The job has no height map to evaluate (it failed, is still running, or measured none)."""
+
+
+def load_height_map(data: DataDir, job_id: str) -> HeightMap:
+    """A finished job's height map as its result files keep it: ``depth.x3p`` (heights and spacing) and, where the
+    method gave one, ``uncertainty.tiff``."""
+    results = data.results(job_id)
+    path = results / HEIGHT_MAP_FILE
+    if not path.is_file():
+        raise NoHeightMap(f"job {job_id} has no {HEIGHT_MAP_FILE} to evaluate")
+    uncertainty = results / UNCERTAINTY_FILE
+    return square_pixels(read_x3p(path),
+                         tifffile.imread(uncertainty).astype(np.float64) if uncertainty.is_file() else None)
+
+
+def save(data: DataDir, job_id: str, record: dict) -> dict:
+    """Keep ``record`` as the job's next evaluation; returns it with its ``id`` (1, 2, ...)."""
+    folder = data.job(job_id) / EVALUATIONS_DIR
+    with _numbering:
+        folder.mkdir(parents=True, exist_ok=True)
+        number = 1 + max((int(p.stem) for p in folder.glob("[0-9][0-9][0-9][0-9].json")), default=0)
+        if number > MAX_EVALUATIONS:
+            raise ValueError(f"job {job_id} already keeps {MAX_EVALUATIONS} evaluations")
+        saved = {"id": number, **record, "created_at": datetime.now(timezone.utc).isoformat()}
+        write_json(folder / f"{number:04d}.json", saved)
+    return saved
+
+
+def saved(data: DataDir, job_id: str) -> list[dict]:
+    """The job's kept evaluations, oldest first."""
+    folder = data.job(job_id) / EVALUATIONS_DIR
+    return [json.loads(path.read_text(encoding="utf-8")) for path in sorted(folder.glob("[0-9][0-9][0-9][0-9].json"))]
+
+
+def saved_one(data: DataDir, job_id: str, number: int) -> dict | None:
+    path: Path = data.job(job_id) / EVALUATIONS_DIR / f"{number:04d}.json"
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
