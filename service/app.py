@@ -11,13 +11,12 @@ from fastapi.responses import RedirectResponse
 from fastapi_offline import FastAPIOffline
 
 from drivers.instrument import Instrument
-from service import dashboard, errors, executor, programs
-from service import opcua
+from service import dashboard, errors, programs
 from service.deps import Service
 from service.events import EventBus
 from service.files import DataDir
 from service.limits import DEFAULT_MAX_JSON_BYTES, FailureThrottle, RequestGate
-from service.queue import JobQueue, configured_lanes
+from service.queue import JobQueue
 from service.stacks import DEFAULT_MAX_STACK_PIXELS
 from service.routers import calibrations, evaluations, health, jobs, keys, uploads
 from service.routers import programs as program_routes
@@ -46,19 +45,16 @@ Acquisition and measurement service of an omm3d optical 3D measuring head.
 
 def create_app(instrument: Instrument, data_dir: str | Path, *,
                max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, max_json_bytes: int = DEFAULT_MAX_JSON_BYTES,
-               max_stack_pixels: int = DEFAULT_MAX_STACK_PIXELS, throttle: FailureThrottle | None = None,
-               http_url: str | None = None) -> FastAPI:
+               max_stack_pixels: int = DEFAULT_MAX_STACK_PIXELS, throttle: FailureThrottle | None = None) -> FastAPI:
     """The application for ``instrument`` (opened on start-up, closed on shutdown) and ``data_dir``.
 
     ``max_upload_bytes`` caps an upload's request, ``max_json_bytes`` every other request's body,
     ``max_stack_pixels`` what an uploaded stack may decode to (:func:`service.stacks.inspect_stack`); ``throttle``
-    decides how many failed authentications a client may make (:class:`service.limits.FailureThrottle`);
-    ``http_url`` is where the HTTP API is served, for the file URLs the OPC UA server hands out (docs/opcua.md)."""
-    jobstore = instrument.config.jobstore
-    store = Store.configured(data_dir, jobstore)
+    decides how many failed authentications a client may make (:class:`service.limits.FailureThrottle`)."""
+    store = Store(data_dir)
     data = DataDir(data_dir)
     bus = EventBus()
-    job_queue = JobQueue(store, data, instrument, bus, lanes=configured_lanes(jobstore), lease_s=jobstore.lease_s)
+    job_queue = JobQueue(store, data, instrument, bus)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -66,11 +62,9 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
         programs.load_files(store, data.root)
         job_queue.start()
         try:
-            with opcua.serving(app.state.service, http_url):  # when the instrument's [opcua] enables it
-                yield
+            yield
         finally:
             job_queue.stop()
-            executor.close_all()
             instrument.close()
             store.close()
 
