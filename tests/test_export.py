@@ -7,6 +7,7 @@ import json
 import cv2
 import numpy as np
 import plyfile
+import trimesh
 import pytest
 import tifffile
 
@@ -141,6 +142,19 @@ def test_point_cloud_is_right_handed_with_units_and_columns_in_its_header(tmp_pa
     corner = points[h - 1, 0]
     normal = np.cross(points[h - 1, 1] - corner, points[h - 2, 0] - corner)
     assert normal[2] > 0 and normal[2] / np.linalg.norm(normal) > 0.5  # the surface faces the camera (+z)
+
+
+def test_trimesh_reads_the_point_cloud_as_written(tmp_path):
+    # A second, independent PLY reader, as a CAD or point-cloud user would open the file (trimesh; Open3D's wheel
+    # is several hundred MB and reads the same header): same points in µm, the colour columns as vertex colours.
+    depth = depth_map()
+    points, intensity = depth_to_points(depth, px_um=0.69, intensity=np.ones_like(depth))
+    path = write_ply(tmp_path / "cloud.ply", points, intensity)
+    cloud = trimesh.load(path)
+    assert isinstance(cloud, trimesh.PointCloud) and len(cloud.vertices) == np.isfinite(depth).sum()
+    np.testing.assert_array_equal(cloud.vertices, points.astype(np.float32))  # float32 in the file, read exactly
+    v = plyfile.PlyData.read(str(path))["vertex"]
+    np.testing.assert_array_equal(cloud.colors[:, :3], np.column_stack([v["red"], v["green"], v["blue"]]))
 
 
 def test_colour_bar_ticks_are_round_values_within_the_range():
