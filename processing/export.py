@@ -62,7 +62,7 @@ def check_px(px_um: float, name: str = "px_um") -> float:
 
 
 def write_tiff(path: str | os.PathLike, image: np.ndarray, *, unit: str | None = None,
-               px_um: float | None = None) -> Path:
+               px_um: float | None = None, info: dict | None = None) -> Path:
     """Write a 2-D array as a single-page TIFF, keeping its dtype (float32 depth maps keep their NaNs), in the
     ImageJ flavour so that ImageJ/Fiji and tifffile read the pixel spacing and the units.
 
@@ -78,6 +78,8 @@ def write_tiff(path: str | os.PathLike, image: np.ndarray, *, unit: str | None =
         Lateral pixel spacing in µm: XResolution = YResolution = 1 / ``px_um`` pixels per µm with ImageJ's
         ``unit=um``. ResolutionUnit is "none", as ImageJ itself writes it for µm (the TIFF tag knows only inch
         and centimetre; a reader that combined centimetre with ImageJ's unit would be off by 10^4).
+    info
+        More keys for the ``Info`` JSON below, e.g. what the values of a code map mean.
 
     The ImageJ description holds ``unit`` and ``vunit``; the ImageJ ``Info`` property (Image > Show Info, and
     ``TiffFile.imagej_metadata["Info"]``) holds JSON ``{"unit", "px_um", "invalid"}`` for readers that do not
@@ -94,8 +96,8 @@ def write_tiff(path: str | os.PathLike, image: np.ndarray, *, unit: str | None =
         image = image.astype(np.float32)
     if image.dtype not in (np.uint8, np.uint16, np.float32):
         raise ValueError(f"image dtype must be uint8, uint16, float32 or float64, got {image.dtype}")
-    info = {"unit": unit, "px_um": px_um, "invalid": "NaN" if image.dtype.kind == "f" else None}
-    metadata: dict = {"Info": json.dumps(info)}
+    about = {"unit": unit, "px_um": px_um, "invalid": "NaN" if image.dtype.kind == "f" else None, **(info or {})}
+    metadata: dict = {"Info": json.dumps(about)}
     if unit is not None:
         metadata["vunit"] = unit
     options: dict = {}

@@ -60,6 +60,31 @@ _RESIDUAL_FLOOR_STEPS = 0.05
 # Default validity limit on the 1-sigma height uncertainty, in Z steps (see shape_from_focus).
 DEFAULT_MAX_UNCERTAINTY_STEPS = 0.75
 
+REJECTION_CODES: dict[int, tuple[str, str]] = {
+    0: ("valid", "measured: a height and its uncertainty"),
+    1: ("out_of_range", "focus peak at the first or last slice, standing out of the curve's floor: the surface lies "
+                        "outside the sweep"),
+    2: ("no_contrast", "uncertainty over max_uncertainty_um, mostly because the focus peak hardly stands out of "
+                       "the noise (its curvature, or its height over the curve's floor): too little texture in focus"),
+    3: ("multimodal", "uncertainty over max_uncertainty_um, mostly because the focus curve has a second peak more "
+                      "than two slices from the first"),
+    4: ("low_confidence", "confidence below min_confidence"),
+    5: ("outlier", "more than outlier_steps Z steps off the 5 x 5 median of the heights around it"),
+    6: ("discontinuity", "within half a focus window of a height jump of more than discontinuity_steps Z steps"),
+    7: ("unconfirmed", "too few measured neighbours (under a quarter of its 5 x 5 box) to confirm or refine it"),
+    8: ("inconsistent", "uncertainty over max_uncertainty_um after refinement: the heights in its focus window "
+                        "spread, or its neighbourhood disagrees with it"),
+}
+"""Why a point of :class:`FocusResult` has no height (``FocusResult.rejection``): one code per decision of the
+pipeline, the first that failed in its order (docs/processing.md has the same table)."""
+REJECTION = {name: code for code, (name, _) in REJECTION_CODES.items()}
+
+
+def rejection_counts(rejection: np.ndarray) -> dict[str, int]:
+    """Number of points per reason of a rejection map (every name of ``REJECTION_CODES``, zeros included)."""
+    counts = np.bincount(np.asarray(rejection, np.uint8).ravel(), minlength=256)
+    return {name: int(counts[code]) for code, (name, _) in REJECTION_CODES.items()}
+
 
 def check_z(z_um: Any, n_slices: int | None = None) -> np.ndarray:
     """Validate stage heights: 1-D, finite, strictly monotonic (either direction), >= 3 of them.
@@ -209,6 +234,7 @@ class _PeakTracker:
         self.best = np.full(shape, -np.inf, np.float32)
         self.index = np.zeros(shape, np.uint16)
         self._k_frame = np.zeros(shape, np.uint16)
+        self._won: list[np.ndarray] = []  # masks (0/255) of the pixels each of the last ``step`` slices won
         # around[d] holds the score at slice index + d, for d in -step..-1, 1..step
         self.around = {d: np.zeros(shape, np.float32) for d in range(-step, step + 1) if d}
         self.history = [np.zeros(shape, np.float32) for _ in range(step)]  # scores of slices k-1 .. k-step
@@ -222,10 +248,13 @@ class _PeakTracker:
     def add(self, score: np.ndarray, image: np.ndarray | None) -> None:
         """Fold in the score (float32, owned by the tracker from now on) and image of the next slice."""
         k = self.count
-        # Slices after the current best: fill the "+d" neighbours of pixels whose best is d slices back.
+        # Slices after the current best: fill the "+d" neighbours of pixels whose best is d slices back. Those
+        # are the pixels that slice k - d won and no later slice did (index == k - d), read off the masks of
+        # the last folds instead of comparing the index frame again.
         for d in range(1, self.step + 1):
             if k - d >= 0:
-                behind = cv2.compare(self.index, k - d, cv2.CMP_EQ)
+                won = self._won[-d]
+                behind = won if d == 1 else cv2.bitwise_and(won, cv2.bitwise_not(self._won[-1]))
                 cv2.copyTo(score, behind, self.around[d])
                 if d == 1 and self.images is not None:
                     cv2.copyTo(image, behind, self.images[1])
@@ -233,6 +262,7 @@ class _PeakTracker:
             far = cv2.compare(cv2.absdiff(self.index, k), self.SEPARATION, cv2.CMP_GT)
             cv2.copyTo(cv2.max(self.second, cv2.min(score, self.best)), far, self.second)
         new = cv2.compare(score, self.best, cv2.CMP_GT)
+        self._won = self._won[1 - self.step:] + [new] if self.step > 1 else [new]
         cv2.max(self.best, score, dst=self.best)
         self._k_frame.fill(k)
         cv2.copyTo(self._k_frame, new, self.index)
@@ -294,6 +324,9 @@ class FocusResult:
     scale
         (H, W) uint8, how each point was measured: 0 from its own focus window, 1 on the coarse grid (its
         window too weak, its 17 px neighbourhood not), 255 invalid.
+    rejection
+        (H, W) uint8, why a point has no height: 0 where it has one, else the code of the first decision that
+        rejected it (``REJECTION_CODES``; :func:`rejection_counts` counts them by name).
     """
 
     depth_um: np.ndarray
@@ -306,6 +339,7 @@ class FocusResult:
     aggregation: dict[str, Any] = field(default_factory=dict)
     uncertainty_um: np.ndarray | None = None
     scale: np.ndarray | None = None
+    rejection: np.ndarray | None = None
 
     @property
     def valid(self) -> np.ndarray:
@@ -533,7 +567,8 @@ class FocusAccumulator:
         range_um = float(abs(z[-1] - z[0]))
         wrong = np.maximum(fine["wrong_peak"], cv2.resize(coarse["wrong_peak"], shape,
                                                           interpolation=cv2.INTER_NEAREST))
-        fine = np.sqrt(np.minimum(fine["fit_um"], range_um) ** 2 + wrong * range_um**2 / 12.0)
+        fit_um, second = fine["fit_um"], coarse["wrong_second"]
+        fine = np.sqrt(np.minimum(fit_um, range_um) ** 2 + wrong * range_um**2 / 12.0)
         limit = opts["max_uncertainty_um"]
         limit = DEFAULT_MAX_UNCERTAINTY_STEPS * dz_um if limit is None else float(limit)
         fine = np.where(ok, fine, np.inf)
@@ -543,15 +578,26 @@ class FocusAccumulator:
         raw = np.where(use_coarse, coarse_depth, depth_raw)
         sigma = np.where(use_coarse, coarse_sigma, fine).astype(np.float32, copy=False)
         scale = np.where(valid, use_coarse.view(np.uint8), np.uint8(255))  # 0 fine, 1 coarse, 255 invalid
+        rejection = _unmeasured_reasons(valid, use_fine | use_coarse, tr.index, tr.count, ok, fit_um, wrong,
+                                        second, shape, range_um)
         outliers = np.zeros(valid.shape, bool)
         if opts["refine"] and valid.any():
             fallback = np.take(z.astype(np.float32), tr.index)
-            depth, outliers = _refine(np.where(ok | use_coarse, raw, fallback), conf, valid, aif, self._dtype,
-                                      dz_um, opts, use_coarse)
+            depth, outliers, jump = _refine(np.where(ok | use_coarse, raw, fallback), conf, valid, aif,
+                                            self._dtype, dz_um, opts, use_coarse)
             kept = np.isfinite(depth)
             sigma = refined_uncertainty(sigma, raw, depth, kept, use_coarse, opts["window"],
                                         3 * COARSE_FACTOR + opts["window"], coarse_spread)
-            depth[kept & ~(sigma <= limit)] = np.nan
+            # in the order of the refinement's decisions; a point the guided filter could not reach has no
+            # measured neighbour within its radius, and one with an infinite uncertainty too few in its box
+            dropped = valid & ~kept
+            rejection[dropped] = REJECTION["unconfirmed"]
+            rejection[dropped & jump] = REJECTION["discontinuity"]
+            rejection[outliers] = REJECTION["outlier"]
+            uncertain = kept & ~(sigma <= limit)
+            rejection[uncertain] = np.where(np.isinf(sigma[uncertain]), np.uint8(REJECTION["unconfirmed"]),
+                                            np.uint8(REJECTION["inconsistent"]))
+            depth[uncertain] = np.nan
         else:
             depth = np.where(valid, raw, np.nan).astype(np.float32, copy=False)
         final = np.isfinite(depth)
@@ -563,7 +609,7 @@ class FocusAccumulator:
         return FocusResult(depth_um=depth, confidence=conf, all_in_focus=aif.astype(np.float32, copy=False),
                            index=tr.index.copy(), depth_raw_um=depth_raw, outliers=outliers, options=used,
                            aggregation=info, uncertainty_um=np.where(final, sigma, np.float32(np.nan)),
-                           scale=scale)
+                           scale=scale, rejection=rejection)
 
     def _peak(self, tr: _PeakTracker, z: np.ndarray, noise_var: np.ndarray, factor: int) -> dict[str, np.ndarray]:
         """Uncertainty of the tracker's peaks, :func:`processing.uncertainty.peak_uncertainty` with the +-1
@@ -611,7 +657,7 @@ def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarra
        towards the window mean. Windows are weighed by how well their model fits, so that ridges and valleys
        are not rounded off (see ``residual_floor`` of :func:`processing.guided.guided_filter`).
 
-    Returns the refined depth (NaN where invalid) and the outlier mask.
+    Returns the refined depth (NaN where invalid), the outlier mask and the mask of the points next to a jump.
     """
     weights = conf * valid
     with np.errstate(divide="ignore", invalid="ignore"):  # the fill's window is the median's
@@ -622,6 +668,7 @@ def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarra
     if opts["outlier_steps"] is not None:
         outliers = valid & ~(np.abs(raw - med) <= opts["outlier_steps"] * dz_um)
     keep = valid & ~outliers
+    near_jump = np.zeros(valid.shape, bool)
     if opts["discontinuity_steps"] is not None:
         square3 = np.ones((3, 3), np.uint8)
         jump = (cv2.dilate(med, square3) - cv2.erode(med, square3)) > opts["discontinuity_steps"] * dz_um
@@ -630,16 +677,45 @@ def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarra
         supported = (valid | np.isfinite(fill)).view(np.uint8)
         jump &= cv2.erode(cv2.medianBlur(supported * np.uint8(255), 5), square3).view(bool)
         half = opts["window"] // 2
-        keep &= ~(cv2.dilate(jump.view(np.uint8), np.ones((2 * half + 1,) * 2, np.uint8)).view(bool) if half else jump)
+        near_jump = cv2.dilate(jump.view(np.uint8), np.ones((2 * half + 1,) * 2, np.uint8)).view(bool) if half else jump
         if coarse is not None:  # a coarse window is 17 px wide
             half = (3 * COARSE_FACTOR + opts["window"]) // 2
-            keep &= ~(coarse & cv2.dilate(jump.view(np.uint8), np.ones((2 * half + 1,) * 2, np.uint8)).view(bool))
+            near_jump = near_jump | (coarse & cv2.dilate(jump.view(np.uint8),
+                                                         np.ones((2 * half + 1,) * 2, np.uint8)).view(bool))
+        keep &= ~near_jump
     yy, xx = np.indices(raw.shape, dtype=np.float32)
     guide = [_normalised_guide(aif, dtype), xx, yy]
     eps = [opts["guided_eps"], _PLANE_EPS_PX2, _PLANE_EPS_PX2]
     smooth = guided_filter(guide, raw, opts["guided_radius"], eps, conf * keep,
                            residual_floor=(_RESIDUAL_FLOOR_STEPS * dz_um) ** 2, subsample=opts["guided_subsample"])
-    return np.where(keep, smooth, np.nan).astype(np.float32, copy=False), outliers
+    return np.where(keep, smooth, np.nan).astype(np.float32, copy=False), outliers, near_jump
+
+
+def _unmeasured_reasons(valid: np.ndarray, usable: np.ndarray, index: np.ndarray, count: int, ok: np.ndarray,
+                        fit_um: np.ndarray, wrong: np.ndarray, second: np.ndarray, size_wh: tuple[int, int],
+                        range_um: float) -> np.ndarray:
+    """The rejection map before refinement (``REJECTION_CODES``): 0 where ``valid``; a peak at the sweep's ends
+    that stands out of the curve's floor; an uncertainty over the limit (``usable`` False: neither the point nor its coarse cell within it) by its
+    larger part: the three-point fit's noise ``fit_um`` (no contrast) or the wrong-peak bound ``wrong``, which is
+    multimodal where at least half of it is the coarse cell's second-mode probability ``second`` (coarse grid,
+    upsampled to ``size_wh``); a flat curve (no vertex, ``ok`` False) has no contrast; a usable point that is
+    not ``valid`` is below ``min_confidence``."""
+    rejection = np.zeros(valid.shape, np.uint8)
+    bad = ~valid
+    if not bad.any():
+        return rejection
+    rejection[bad] = REJECTION["low_confidence"]
+    weak = ~usable
+    modes = cv2.resize(second, size_wh, interpolation=cv2.INTER_NEAREST)[weak]
+    chance = wrong[weak]
+    # the variance each part adds, as in the uncertainty: the fit's (capped at the sweep) and a wrong peak's
+    multimodal = ((chance * range_um**2 / 12.0 > np.minimum(fit_um[weak], range_um) ** 2)
+                  & (modes >= 0.5 * chance) & ok[weak])
+    rejection[weak] = np.where(multimodal, np.uint8(REJECTION["multimodal"]), np.uint8(REJECTION["no_contrast"]))
+    # a peak at an end of the sweep is a surface outside it where the peak stands out of the curve's floor (a
+    # wrong-peak bound under one half); a flat, noise-only curve peaks at an end by chance, for want of contrast
+    rejection[weak & ((index == 0) | (index >= count - 1)) & (wrong < 0.5)] = REJECTION["out_of_range"]
+    return rejection
 
 
 def _normalised_guide(aif: np.ndarray, dtype: np.dtype) -> np.ndarray:

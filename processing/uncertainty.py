@@ -199,7 +199,10 @@ def vertex_sigma(f_lo: np.ndarray, f0: np.ndarray, f_hi: np.ndarray, var_lo: np.
     f_lo, f0, f_hi = (np.maximum(np.asarray(a, np.float32), np.float32(1e-18)) for a in (f_lo, f0, f_hi))
     if gaussian:
         l_lo, l0, l_hi = frame_log(f_lo), frame_log(f0), frame_log(f_hi)
-        var_lo, var0, var_hi = var_lo / (f_lo * f_lo), var0 / (f0 * f0), var_hi / (f_hi * f_hi)
+        # the logarithms are taken, so the (floored, hence fresh) samples can be squared in place
+        for f in (f_lo, f0, f_hi):
+            f *= f
+        var_lo, var0, var_hi = var_lo / f_lo, var0 / f0, var_hi / f_hi
     else:
         l_lo, l0, l_hi = f_lo, f0, f_hi
     a, b, c = l_hi - l0, l_lo - l0, l_lo - l_hi
@@ -271,27 +274,40 @@ def peak_uncertainty(best: np.ndarray, f_lo: np.ndarray, f_hi: np.ndarray, total
     -------
     dict
         ``sigma_um`` (the 1-sigma height uncertainty), ``fit_um`` (the noise part),
-        ``wrong_peak`` (the probability bound), ``floor`` (the curve's mean off the peak).
+        ``wrong_peak`` (the probability bound), ``floor`` (the curve's mean off the peak), ``wrong_second`` (the
+        part of the bound from the runner-up, the multimodality; zeros without ``second``).
     """
     q1, v1 = unit_noise(measure, window, factor)
     p = NOISE_POWER[measure]
     # float32 throughout: these are frame-sized temporaries at the end of a sweep, and 7 significant digits are
     # far more than an uncertainty needs
-    sn = np.sqrt(np.maximum(noise_var, 0.0)).astype(np.float32) * np.float32(intensity_scale)
-    q, v = np.float32(q1) * sn**p, np.float32(v1) * sn ** (2 * p)
+    # the noise's standard deviation to the power p, from its variance without a square root or a power where
+    # p is even (a float32 ``x ** 4`` costs as much as a dozen multiplications over a frame)
+    power = np.maximum(np.asarray(noise_var, np.float32), np.float32(0.0))
+    power *= np.float32(intensity_scale * intensity_scale)
+    if p == 1:
+        power = np.sqrt(power, out=power)
+    elif p == 4:
+        power *= power
+    q, v = np.float32(q1) * power, np.float32(v1) * power
+    v *= power
     best, f_lo, f_hi = (np.asarray(a, np.float32) for a in (best, f_lo, f_hi))
-    gain = _noise_gain(q, v)
+    # 2 v / q = (2 v1 / q1) sigma^p, 0 for a noiseless camera
+    power *= np.float32(2.0 * v1 / q1 if q1 > 0 else 0.0)
+    gain = power
     var0, var_lo, var_hi = (measure_variance(a, q, v, gain) for a in (best, f_lo, f_hi))
     fit = vertex_sigma(f_lo, best, f_hi, var_lo, var0, var_hi, spacing_um, gaussian)
     n_floor = max(count - 3, 1)
     floor = (np.asarray(total, np.float32) - best - f_lo - f_hi) / np.float32(n_floor)
     wrong = wrong_peak_probability(best, floor, var0, measure_variance(floor, q, v, gain), n_floor)
+    modes = np.zeros(wrong.shape, np.float32)
     if second is not None:
         f2 = np.asarray(second, np.float32)
-        wrong = np.minimum(1.0, wrong + wrong_peak_probability(best, f2, var0, measure_variance(f2, q, v, gain), 1))
+        modes = wrong_peak_probability(best, f2, var0, measure_variance(f2, q, v, gain), 1)
+        wrong = np.minimum(1.0, wrong + modes)
     sigma = np.sqrt(np.minimum(fit, range_um) ** 2 + wrong * range_um**2 / 12.0)
     return dict(sigma_um=sigma.astype(np.float32), fit_um=fit.astype(np.float32),
-                wrong_peak=wrong.astype(np.float32), floor=floor.astype(np.float32))
+                wrong_peak=wrong.astype(np.float32), floor=floor.astype(np.float32), wrong_second=modes)
 
 
 # Weights of the refined map's uncertainty (refined_uncertainty), fitted on the training textures of

@@ -26,7 +26,7 @@ from processing import export
 from processing.eff import edge_from_focus
 from processing.evaluation import features
 from processing.evaluation.regions import rectangle_mask
-from processing.sff import FocusAccumulator, FocusResult
+from processing.sff import REJECTION_CODES, FocusAccumulator, FocusResult, rejection_counts
 from processing.summary import depth_summary
 from processing.x3p import X3pMetadata, write_x3p
 from service.files import sha256_of, write_json
@@ -179,7 +179,8 @@ class Pipeline:
 
     def _write_dense(self, dense: FocusResult) -> list[tuple[str, str]]:
         return write_height_maps(self.results_dir, dense.depth_um, dense.confidence, dense.all_in_focus, self.px_um,
-                                 info=self.info, calibration=self.calibration, uncertainty_um=dense.uncertainty_um)
+                                 info=self.info, calibration=self.calibration, uncertainty_um=dense.uncertainty_um,
+                                 rejection=dense.rejection)
 
     def _write_edges(self) -> tuple[dict, list[tuple[str, str]]]:
         edges = edge_from_focus(self._accumulator, **_options(self.options, _EFF_OPTIONS))
@@ -206,9 +207,11 @@ def result_record(results_dir: Path, job_id: str, name: str, description: str) -
 def write_height_maps(out: Path, depth_um: np.ndarray, confidence: np.ndarray, all_in_focus: np.ndarray,
                       px_um: float, origin_um: tuple[float, float] = (0.0, 0.0), *, info: dict | None = None,
                       calibration: CalibrationConfig | None = None,
-                      uncertainty_um: np.ndarray | None = None) -> list[tuple[str, str]]:
-    """depth.tiff, depth.x3p, confidence.tiff, all_in_focus.png, with ``uncertainty_um`` uncertainty.tiff and, when
-    any point is valid, depth.png and points.ply (pixel (0, 0) at ``origin_um`` = (x, y), y down the rows as in
+                      uncertainty_um: np.ndarray | None = None,
+                      rejection: np.ndarray | None = None) -> list[tuple[str, str]]:
+    """depth.tiff, depth.x3p, confidence.tiff, all_in_focus.png, with ``uncertainty_um`` uncertainty.tiff, with
+    ``rejection`` (processing.sff.REJECTION_CODES) rejection.tiff and, when any point is valid, depth.png and
+    points.ply (pixel (0, 0) at ``origin_um`` = (x, y), y down the rows as in
     depth.x3p; the cloud's own y runs up); returns (name, description) of each file written.
 
     ``info`` (the job's :func:`run_info`) and ``calibration`` (the height calibration applied, ``None`` for
@@ -230,6 +233,11 @@ def write_height_maps(out: Path, depth_um: np.ndarray, confidence: np.ndarray, a
         export.write_tiff(out / "uncertainty.tiff", uncertainty_um, unit="um", px_um=px_um)
         files.append(("uncertainty.tiff", "1-sigma height uncertainty of every valid point, float32 µm, NaN where "
                                           "invalid (docs/processing.md); pixel spacing as depth.tiff."))
+    if rejection is not None:
+        codes = {str(code): {"name": name, "meaning": meaning} for code, (name, meaning) in REJECTION_CODES.items()}
+        export.write_tiff(out / "rejection.tiff", rejection, px_um=px_um, info={"codes": codes})
+        files.append(("rejection.tiff", "Why each point has no height: uint8 code, 0 where measured; the code table "
+                                        "is in the file's ImageJ Info (docs/processing.md)."))
     if np.isfinite(depth_um).any():
         export.write_depth_png(out / "depth.png", depth_um, px_um)
         points, intensity = export.depth_to_points(depth_um, px_um, all_in_focus)
@@ -275,6 +283,7 @@ def _dense_summary(dense: FocusResult) -> dict:
     return {
         **depth_summary(dense.depth_um, dense.confidence),
         "median_uncertainty_um": _median(dense.uncertainty_um),
+        "rejection_counts": None if dense.rejection is None else rejection_counts(dense.rejection),
         "outliers_removed": int(dense.outliers.sum()),
         "options": {k: v for k, v in dense.options.items()},
         "aggregation": dense.aggregation or {"method": "box"},
