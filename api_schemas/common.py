@@ -34,7 +34,8 @@ class ErrorResponse(Model):
 def error_responses(*codes: int) -> dict[int | str, dict]:
     """OpenAPI ``responses=`` entry documenting the given error codes with :class:`ErrorResponse`."""
     meaning = {
-        400: "Malformed request (bad header, unreadable upload).",
+        400: "Malformed request (bad header, unreadable upload), or a `Host` header the server does not answer to "
+             "(`omm3d serve --allowed-hosts`).",
         401: "No API key, or an unknown or revoked one.",
         403: "The key's role does not allow this.",
         404: "No such resource.",
@@ -50,6 +51,6 @@ def error_responses(*codes: int) -> dict[int | str, dict]:
         503: "The instrument is emergency-stopped or not available.",
         504: "A device did not answer within its timeout.",
     }
-    if 401 in codes:  # every route with a key is behind the failed-authentication throttle and the body cap
-        codes = tuple(sorted({*codes, 413, 429}))
+    if 401 in codes:  # every route with a key is behind the host check, the failed-authentication throttle and
+        codes = tuple(sorted({*codes, 400, 413, 429}))  # the body cap
     return {code: {"model": ErrorResponse, "description": meaning[code]} for code in codes}

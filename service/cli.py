@@ -30,6 +30,7 @@ from drivers.instrument import Instrument
 from api_schemas import Job, JobEvent, JobSpec
 from api_schemas.jobs import JOB_KINDS
 from service.client import ApiError, Client
+from service.connections import DEFAULT_HEADER_TIMEOUT_S, DEFAULT_KEEP_ALIVE_S, DEFAULT_MAX_HEADER_BYTES
 from service.files import atomic_path, write_bytes
 
 
@@ -114,6 +115,19 @@ def _parser() -> argparse.ArgumentParser:
                        help="where job records and raw data are kept (default: ./data)")
     serve.add_argument("--no-startup-key", action="store_true",
                        help="do not print a fresh admin key (for a PC whose log is kept; use `omm3d keys`)")
+    limits = serve.add_argument_group("connection limits (issue 18; docs/security.md)")
+    limits.add_argument("--max-connections", type=int, default=None, metavar="N",
+                        help="open connections at most; beyond it the one waiting longest for its request is closed "
+                             "(default: the open-files limit less 192, at most 1024)")
+    limits.add_argument("--header-timeout", type=float, default=DEFAULT_HEADER_TIMEOUT_S, metavar="S",
+                        help="seconds a connection has to send a request's headers (default: %(default)g)")
+    limits.add_argument("--keep-alive", type=float, default=DEFAULT_KEEP_ALIVE_S, metavar="S",
+                        help="seconds an idle keep-alive connection is kept (default: %(default)g)")
+    limits.add_argument("--max-header-bytes", type=int, default=DEFAULT_MAX_HEADER_BYTES, metavar="B",
+                        help="largest request line plus headers, bytes (default: %(default)d)")
+    limits.add_argument("--allowed-hosts", default=os.environ.get("OMM3D_ALLOWED_HOSTS"), metavar="H,H",
+                        help="Host names the server answers to, comma-separated, '*' for any (default: localhost, "
+                             "127.0.0.1, [::1] and --host; for 0.0.0.0 also this PC's name and addresses)")
     serve.set_defaults(run=_serve)
 
     keys = commands.add_parser("keys", help="API keys of a data directory (run on the instrument PC)")
@@ -327,7 +341,9 @@ def _serve(args: argparse.Namespace) -> int:
     from service.server import serve
 
     serve(args.config, host=args.host, port=args.port, data_dir=args.data_dir,
-          startup_key=not args.no_startup_key)
+          startup_key=not args.no_startup_key, max_connections=args.max_connections,
+          header_timeout_s=args.header_timeout, keep_alive_s=args.keep_alive, max_header_bytes=args.max_header_bytes,
+          allowed_hosts=[h.strip() for h in args.allowed_hosts.split(",") if h.strip()] if args.allowed_hosts else None)
     return 0
 
 

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import logging
+import os
+import socket
 
 import uvicorn
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from drivers.config import load_config
 from drivers.instrument import Instrument
 from service.app import DEFAULT_MAX_UPLOAD_BYTES, create_app
 from service.auth import issue_key
+from service.connections import (BACKLOG, DEFAULT_HEADER_TIMEOUT_S, DEFAULT_KEEP_ALIVE_S, DEFAULT_MAX_HEADER_BYTES,
+                                 RateLimitedLog, default_max_connections, guarded_protocol)
 from service.files import lock_data_dir
 from service.store import Store
 
@@ -18,16 +23,28 @@ STARTUP_KEY_LABEL = "startup"
 
 def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, data_dir: str = "data", *,
           startup_key: bool = True, max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
-          log_level: str = "info") -> None:
+          log_level: str = "info", max_connections: int | None = None,
+          header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S, keep_alive_s: float = DEFAULT_KEEP_ALIVE_S,
+          max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES, allowed_hosts: list[str] | None = None) -> None:
     """Serve until interrupted. Prints the URL and, with ``startup_key``, a fresh admin key.
 
     Raises :class:`service.files.DataDirInUse` (a ``ValueError``) if another server runs on ``data_dir``.
+
+    ``max_connections`` (default :func:`service.connections.default_max_connections`, from the open-files limit)
+    and ``header_timeout_s`` bound what idle connections may hold (:func:`service.connections.guarded_protocol`),
+    ``keep_alive_s`` is uvicorn's keep-alive timeout and ``max_header_bytes`` h11's limit on a request's line and
+    headers (400 beyond it). ``allowed_hosts`` are the ``Host`` names the server answers to (400 otherwise, against
+    DNS rebinding); by default the loopback names and the bound host (for a wildcard address also this PC's name
+    and addresses); ``["*"]`` turns the check off. Files are created owner-only (umask 077, data directory 0700).
 
     The startup key replaces the one printed at the previous start (that one is revoked), so restarts do not pile
     up admin keys; on an instrument PC whose log is kept, pass ``startup_key=False`` and create keys with
     ``omm3d keys create``.
     """
+    # The data directory holds measurements and key hashes: readable by the service's user only.
+    os.umask(0o077)
     lock_data_dir(data_dir)  # held until the process exits
+    os.chmod(data_dir, 0o700)
     instrument = Instrument.from_config(load_config(config_path))
     key = _rotate_startup_key(data_dir) if startup_key else None
     app = create_app(instrument, data_dir, max_upload_bytes=max_upload_bytes)
@@ -36,7 +53,30 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
           f"data in {data_dir}", flush=True)
     if key is not None:
         print(f"omm3d: admin API key (revoked at the next start): {key}", flush=True)
-    uvicorn.run(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=5)
+    limit = max_connections or default_max_connections()
+    hosts = allowed_hosts or default_allowed_hosts(host)
+    # uvicorn's limit_concurrency is not used: it answers 503 to a request beyond it but never closes a connection
+    # that sends none, which is what exhausted the file descriptors; the guarded protocol does that.
+    config = uvicorn.Config(TrustedHostMiddleware(app, allowed_hosts=hosts, www_redirect=False), host=host,
+                            port=port, log_level=log_level, timeout_graceful_shutdown=5, timeout_keep_alive=keep_alive_s,
+                            h11_max_incomplete_event_size=max_header_bytes, backlog=BACKLOG,
+                            http=guarded_protocol(max_connections=limit, header_timeout_s=header_timeout_s))
+    RateLimitedLog().install("uvicorn", "uvicorn.error", "uvicorn.access")  # after uvicorn.Config set up logging
+    uvicorn.Server(config).run()
+
+
+def default_allowed_hosts(host: str) -> list[str]:
+    """The ``Host`` names a server bound to ``host`` answers to by default: the loopback names, ``host`` itself
+    and, for a wildcard address, this PC's name, full name and addresses."""
+    names = {"localhost", "127.0.0.1", "[::1]", f"[{host}]" if ":" in host else host}  # as a Host header writes them
+    if host in ("0.0.0.0", "::", ""):
+        fqdn = socket.getfqdn()
+        names |= {socket.gethostname(), fqdn}
+        try:
+            names |= set(socket.gethostbyname_ex(fqdn)[2])
+        except OSError:  # a PC whose own name does not resolve
+            pass
+    return sorted(name.lower() for name in names if name)
 
 
 def _rotate_startup_key(data_dir: str) -> str:

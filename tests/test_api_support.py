@@ -6,6 +6,7 @@ a temporary folder, so tests can kill it (SIGKILL, as a crash would) and start i
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import signal
@@ -59,10 +60,15 @@ def free_port() -> int:
 class ServerProcess:
     """``omm3d serve`` in a child process; :meth:`start` waits until ``/api/v1/health`` answers."""
 
-    def __init__(self, data_dir: Path, config: Path | None, *, max_upload_bytes: int = 64 << 20) -> None:
+    def __init__(self, data_dir: Path, config: Path | None, *, max_upload_bytes: int = 64 << 20,
+                 serve_kwargs: dict | None = None, preexec_fn=None) -> None:
+        """``serve_kwargs`` are more keyword arguments of ``serve`` (JSON values); ``preexec_fn`` runs in the child
+        before the server starts (e.g. to lower a resource limit)."""
         self.data_dir = data_dir
         self.config = config
         self.max_upload_bytes = max_upload_bytes
+        self.serve_kwargs = serve_kwargs or {}
+        self.preexec_fn = preexec_fn
         self.port = 0
         self.key = ""
         self.proc: subprocess.Popen | None = None
@@ -89,14 +95,14 @@ class ServerProcess:
 
     def _start(self, deadline: float, timeout_s: float) -> "ServerProcess":
         self.port = free_port()
-        code = ("import sys; from service.server import serve; "
+        code = ("import json, sys; from service.server import serve; "
                 "serve(sys.argv[1] or None, '127.0.0.1', int(sys.argv[2]), sys.argv[3], "
-                "max_upload_bytes=int(sys.argv[4]), log_level='warning')")
+                "max_upload_bytes=int(sys.argv[4]), log_level='warning', **json.loads(sys.argv[5]))")
         self.proc = subprocess.Popen(
             [sys.executable, "-c", code, str(self.config or ""), str(self.port), str(self.data_dir),
-             str(self.max_upload_bytes)],
-            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ,
-                                                                                      "PYTHONUNBUFFERED": "1"})
+             str(self.max_upload_bytes), json.dumps(self.serve_kwargs)],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=self.preexec_fn,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
         lines: queue.Queue[str] = queue.Queue()
         threading.Thread(target=self._pump, args=(lines,), daemon=True).start()
         while not self.key:

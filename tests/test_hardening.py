@@ -1,4 +1,5 @@
-"""Cheap requests that used to answer 500 or fail the job later (issue 18, rows 2, 4 and 8), through a real server.
+"""Cheap requests that used to answer 500, fail the job later or stall the server (issue 18, rows 2, 4, 7 and 8),
+through a real server.
 
 Each reproducer of the issue is sent as a client would send it and must be refused at the door with a 4xx whose
 ``errors`` name the field, and the exact message.
@@ -6,8 +7,14 @@ Each reproducer of the issue is sent as a client would send it and must be refus
 
 from __future__ import annotations
 
+import errno
 import io
+import logging
+import os
+import resource
+import socket
 import struct
+import time
 import zlib
 
 import numpy as np
@@ -15,8 +22,9 @@ import pytest
 import tifffile
 
 from drivers.camera.simulated import EXPOSURE_RANGE_US, GAIN_RANGE_DB
+from service.connections import DEFAULT_MAX_HEADER_BYTES, RESERVED_FDS, RateLimitedLog
 from service.stacks import DEFAULT_MAX_STACK_PIXELS
-from tests.test_api_support import ServerProcess, write_config
+from tests.test_api_support import ServerProcess, wait_for, write_config
 
 
 @pytest.fixture(scope="module")
@@ -150,3 +158,95 @@ def test_more_pages_than_slices_are_refused_without_reading_them_all(http):
             tif.write(np.zeros((3, 3), np.uint8), photometric="minisblack", contiguous=False)
     assert _refused(_upload(http, "pages.tif", buffer.getvalue()), 422, "file") == \
         "more than 1000 pages; between 3 and 1000 are needed"
+
+
+# -- row 7: a connection flood -------------------------------------------------------------------------------------
+FLOOD_NOFILE = 256  # the server's open-files limit in these tests: its default connection cap is 256 - 192
+
+
+def _lower_nofile() -> None:
+    resource.setrlimit(resource.RLIMIT_NOFILE, (FLOOD_NOFILE, FLOOD_NOFILE))
+
+
+def _idle_connections(port: int, count: int) -> list[socket.socket]:
+    """``count`` connections that never send a byte (each connect is accepted by the kernel's backlog at once)."""
+    sockets = []
+    for _ in range(count):
+        sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+        sock.setblocking(False)
+        sockets.append(sock)
+    return sockets
+
+
+def _closed_by_server(sock: socket.socket) -> bool:
+    try:
+        return sock.recv(1) == b""
+    except BlockingIOError:
+        return False
+    except ConnectionResetError:
+        return True
+
+
+@pytest.fixture(scope="module")
+def flooded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("flood")
+    srv = ServerProcess(root / "data", write_config(root / "head.toml", "step", 30.0),
+                        serve_kwargs={"header_timeout_s": 2.0}, preexec_fn=_lower_nofile).start()
+    sockets: list[socket.socket] = []
+    yield srv, sockets
+    for sock in sockets:
+        sock.close()
+    srv.stop()
+
+
+def test_idle_connections_beyond_the_open_files_limit_leave_health_and_the_stop_answering(flooded):
+    srv, sockets = flooded
+    sockets += _idle_connections(srv.port, 2 * FLOOD_NOFILE)  # 512 idle connections against 256 descriptors
+    # Answers at all: before, the stop timed out (10 s) because accept() failed with EMFILE.
+    with srv.http() as http:
+        assert http.get("/api/v1/health", timeout=5).status_code == 200
+        stopped = http.post("/api/v1/instrument/stop", json={"reason": "flood"}, timeout=5)
+        assert stopped.status_code == 200 and stopped.json()["emergency_stopped"]
+        assert http.post("/api/v1/instrument/reset", timeout=5).status_code == 200
+    # Beyond the cap the connections that waited longest were closed at once; the rest after the header timeout.
+    assert sum(map(_closed_by_server, sockets)) >= 2 * FLOOD_NOFILE - (FLOOD_NOFILE - RESERVED_FDS)
+    wait_for(lambda: all(map(_closed_by_server, sockets)), 30, "the header timeout to close every idle connection")
+    log = srv.log()
+    assert "Too many open files" not in log and "Traceback" not in log, log
+
+
+def test_headers_growing_beyond_the_header_limit_are_refused(flooded):
+    srv, _ = flooded
+    # Headers that never end: the server must not buffer them for ever (h11 refuses an incomplete request larger
+    # than the limit).
+    with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as sock:
+        sock.sendall(b"GET /api/v1/health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Padding: " + b"x" * 2 * DEFAULT_MAX_HEADER_BYTES)
+        answer = sock.recv(4096)
+    assert answer.startswith(b"HTTP/1.1 400 ") and answer.endswith(b"Invalid HTTP request received."), answer
+    with srv.http() as http:
+        assert http.get("/api/v1/health").status_code == 200
+
+
+def test_too_many_open_files_is_logged_once_per_interval_with_a_count():
+    log = logging.getLogger("omm3d.test.ratelimit")
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    log.addHandler(handler)
+    log.propagate = False
+    limiter = RateLimitedLog(interval_s=0.2)
+    handler.addFilter(limiter)
+    try:
+        error = OSError(errno.EMFILE, os.strerror(errno.EMFILE))
+        for _ in range(50):
+            log.error("socket.accept() out of system resource", exc_info=error)
+        log.warning("an unrelated warning")
+        time.sleep(0.25)  # past the interval
+        log.error("socket.accept() out of system resource", exc_info=error)
+    finally:
+        log.removeHandler(handler)
+    assert stream.getvalue().splitlines() == [
+        "socket.accept() out of system resource: [Errno 24] Too many open files",
+        "an unrelated warning",
+        "socket.accept() out of system resource: [Errno 24] Too many open files (49 more suppressed in the previous "
+        "0.2 s)",
+    ]

@@ -176,7 +176,7 @@ def test_every_operation_of_the_openapi_needs_a_key_before_its_body_is_read(serv
             answer = anonymous.request(method, path, content=b"{" * (2 * DEFAULT_MAX_JSON_BYTES),
                                        headers={"Content-Type": "application/json"})
             assert answer.status_code == 401, (method, path, answer.text)
-            assert {"401", "413", "429"} <= set(operation["responses"]), (method, path)
+            assert {"400", "401", "413", "429"} <= set(operation["responses"]), (method, path)
             assert operation["security"], (method, path)
 
 
@@ -197,3 +197,27 @@ def test_the_throttle_forgets_failures_that_left_the_window(monkeypatch):
     assert throttle.retry_after_s("a") == 10  # the one at 10 s leaves at 70 s
     with pytest.raises(ValueError, match=r"^max_failures: must be >= 1, got 0$"):
         limits.FailureThrottle(max_failures=0)
+
+
+# -- row 10: hygiene -----------------------------------------------------------------------------------------------
+def test_a_foreign_host_header_is_refused_against_dns_rebinding(server):
+    # A page of evil.example whose name was rebound to 127.0.0.1 sends its own name as Host.
+    with server.http() as http:
+        for host in ("evil.example", f"evil.example:{server.port}", "127.0.0.1.nip.io", "[::2]"):
+            for path in ("/api/v1/health", "/api/v1/jobs", "/"):
+                answer = http.get(path, headers={"Host": host})
+                assert (answer.status_code, answer.text) == (400, "Invalid host header"), (host, path)
+        for host in (f"localhost:{server.port}", f"127.0.0.1:{server.port}", f"[::1]:{server.port}", "LOCALHOST"):
+            assert http.get("/api/v1/jobs", headers={"Host": host}).status_code == 200, host
+
+
+def test_the_data_directory_is_readable_by_the_service_user_only(server):
+    with server.http() as http:
+        tiff = b"II*\x00" + bytes(4)  # refused, but the upload's spool and the database are touched
+        http.post("/api/v1/uploads", files={"file": ("a.tif", tiff, "application/octet-stream")})
+    root = server.data_dir
+    assert root.stat().st_mode & 0o777 == 0o700
+    paths = [root, *root.rglob("*")]
+    assert {p.name for p in paths} >= {"omm3d.sqlite", "jobs", "uploads", ".lock"}
+    loose = {str(p.relative_to(root)): oct(p.stat().st_mode & 0o777) for p in paths if p.stat().st_mode & 0o077}
+    assert loose == {}
