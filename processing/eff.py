@@ -157,7 +157,7 @@ def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, u
         if not acc.edges:
             raise ValueError("the accumulator was built without edges=True, so it has no edge focus data")
         z = acc._checked_z()
-        mean_image = (acc._image_sum * (1.0 / z.size)).astype(np.float32)
+        mean_image = (acc._image_sum * (1.0 / z.size)).astype(np.float32, copy=False)
         edges, magnitude, thresholds = _detect_edges(mean_image, upper, lower)
         flat = np.flatnonzero(edges)
         full = acc._edge
@@ -170,7 +170,7 @@ def edge_from_focus(stack: np.ndarray | FocusAccumulator, z_um: Any = None, *, u
     else:
         check_stack(stack)
         z = check_z(z_um, stack.shape[0])
-        mean_image = (_stack_sum(stack) * (1.0 / z.size)).astype(np.float32)
+        mean_image = (_stack_sum(stack) * (1.0 / z.size)).astype(np.float32, copy=False)
         edges, magnitude, thresholds = _detect_edges(mean_image, upper, lower)
         flat = np.flatnonzero(edges)
         noise, dtype = SensorNoise(), stack.dtype
@@ -222,15 +222,15 @@ def _edge_heights(tracker: _PeakTracker, flat: np.ndarray, edges: np.ndarray, me
                          tracker.count, noise_var, second=tracker.second, measure="tenengrad", window=window, factor=1,
                          intensity_scale=intensity_scale(dtype), spacing_um=float(np.median(np.abs(np.diff(z)))),
                          range_um=range_um, gaussian=interpolation == "gaussian")
-    sigma = np.where(ok, u["sigma_um"], np.inf).astype(np.float32)
+    sigma = np.where(ok, u["sigma_um"], np.inf).astype(np.float32, copy=False)
     # sums over the edge points within the neighbourhood, as box filters over maps that are zero off the edges;
     # heights in Z steps from the sweep's middle, so that float32 squares (<= 1e4) keep the scatter to 1e-3 steps^2
     h, w = edges.shape
     size = (2 * _CONTOUR_RADIUS + 1,) * 2
     dz_um = float(np.median(np.abs(np.diff(z))))
     mid = 0.5 * (z[0] + z[-1])
-    zs = np.where(ok, (depth - mid) / dz_um, 0.0).astype(np.float32)
-    var_own = np.where(ok, (sigma / dz_um) ** 2, np.inf).astype(np.float32)
+    zs = np.where(ok, (depth - mid) / dz_um, 0.0).astype(np.float32, copy=False)
+    var_own = np.where(ok, (sigma / dz_um) ** 2, np.inf).astype(np.float32, copy=False)
     height = np.zeros(h * w, np.float32)
     height[flat] = zs
     height = height.reshape(h, w)
@@ -261,15 +261,15 @@ def _edge_heights(tracker: _PeakTracker, flat: np.ndarray, edges: np.ndarray, me
         var_mean = np.where(s0 > 0, var_mean, np.inf)
     robust = robust * dz_um + mid
     var_mean = var_mean * dz_um**2
-    final_sigma = np.sqrt(var_mean).astype(np.float32)
+    final_sigma = np.sqrt(var_mean).astype(np.float32, copy=False)
     certain = final_sigma <= limit_um
     uncertain = ok & ~certain
     inconsistent = ok & certain & ~own
     keep = ok & certain & own
     dropped = dict(range=int(np.count_nonzero(~ok)), uncertain=int(np.count_nonzero(uncertain)),
                    contour=int(np.count_nonzero(inconsistent)))
-    return (np.where(keep, robust, np.nan).astype(np.float32), np.where(keep, final_sigma, np.nan).astype(np.float32),
-            dropped)
+    return (np.where(keep, robust, np.nan).astype(np.float32, copy=False),
+            np.where(keep, final_sigma, np.nan).astype(np.float32, copy=False), dropped)
 
 
 def _stack_sum(stack: np.ndarray) -> np.ndarray:

@@ -100,7 +100,7 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps,
     # (The median of every 4th row and column is as good a reference as the full one, at a sixteenth the cost.)
     sample = src[::4, ::4][support[::4, ::4]]
     ref = np.float32(np.median(sample)) if sample.size else np.float32(0.0)
-    p = np.where(support, src - ref, 0.0).astype(np.float32)
+    p = np.where(support, src - ref, 0.0).astype(np.float32, copy=False)
 
     if subsample == 1:
         coef, bias, ok = _coefficients(channels, p, w, 2 * int(radius) + 1, eps_c, residual_floor)
@@ -118,16 +118,17 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps,
 
         w_s = down(w)
         with np.errstate(divide="ignore", invalid="ignore"):
-            p_s = np.where(w_s > 0, down(w * p) / w_s, 0.0).astype(np.float32)
+            p_s = np.where(w_s > 0, down(w * p) / w_s, 0.0).astype(np.float32, copy=False)
         r_s = max(1, int(round(radius / f)))
         coef, bias, ok = _coefficients([down(g) for g in channels], p_s, w_s, 2 * r_s + 1, eps_c, residual_floor)
         full = (wd + pad[1][1], h + pad[0][1])
         up = lambda x: cv2.resize(x, full, interpolation=cv2.INTER_LINEAR)[:h, :wd]  # noqa: E731
         coef, bias = [up(c) for c in coef], up(bias)
-        ok = up(ok.astype(np.float32)) > 0
+        ok = up(ok.astype(np.float32, copy=False)) > 0
     out = bias
     for c, g in zip(coef, channels):
-        out += c * g
+        c *= g  # the coefficient maps are this call's own
+        out += c
     out[~ok] = np.nan
     out += ref
     return out.astype(np.float32, copy=False)
@@ -140,7 +141,7 @@ def _coefficients(channels: list[np.ndarray], p: np.ndarray, w: np.ndarray, size
     pw = p * w
     w_sum = box_mean(w, size)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(w_sum > 0, 1.0 / w_sum, 0.0).astype(np.float32)
+        inv = np.where(w_sum > 0, 1.0 / w_sum, 0.0).astype(np.float32, copy=False)
         mean = lambda x: box_mean(x, size) * inv  # noqa: E731  (weighted window mean)
         wi = [w * g for g in channels]
         mu = [mean(x) for x in wi]
@@ -161,7 +162,7 @@ def _coefficients(channels: list[np.ndarray], p: np.ndarray, w: np.ndarray, size
             win_w = w_sum / (res + np.float32(residual_floor))
         coef_w = box_mean(win_w, size)
         ok = coef_w > 0
-        norm = np.where(ok, 1.0 / coef_w, 0.0).astype(np.float32)
+        norm = np.where(ok, 1.0 / coef_w, 0.0).astype(np.float32, copy=False)
         coef = [box_mean(ai * win_w, size) * norm for ai in a]
         bias = box_mean(b * win_w, size) * norm
     return coef, bias, ok

@@ -186,7 +186,8 @@ def locate_peak(index: np.ndarray, best: np.ndarray, around: dict[int, np.ndarra
     interior = (index > 0) & (index < K - 1)
     z_ref = np.float32(z[0])
     if interpolation == "none":
-        return np.where(interior, at["z0"] + z_ref, np.nan).astype(np.float32), np.zeros(idx.shape), interior
+        depth = np.where(interior, at["z0"] + z_ref, np.nan).astype(np.float32, copy=False)
+        return depth, np.zeros(idx.shape), interior
     if s > 1:
         wide = np.take(wide_t, idx)
         f_lo = np.where(wide, around[-s], around[-1])
@@ -287,7 +288,7 @@ class _PeakTracker:
         side = np.where(frac >= 0, self.images[1], self.images[-1])
         edge = (self.index <= 0) | (self.index >= self.count - 1)
         w[edge] = 0.0  # no neighbour on that side of the sweep
-        return (1.0 - w) * self.images[0] + w * side.astype(np.float32)
+        return (1.0 - w) * self.images[0] + w * side.astype(np.float32, copy=False)
 
 
 @dataclass
@@ -543,17 +544,20 @@ class FocusAccumulator:
         # On a textureless patch the per-pixel ratio fluctuates with the noise and a few pixels always look
         # peaked, but their neighbourhood average stays low; next to texture the average is high while the
         # pixel's own curve, lit only by defocused spill, is flat. The smaller of the two catches both.
-        peakness = peakness.astype(np.float32)
+        peakness = peakness.astype(np.float32, copy=False)
         conf = np.clip(np.minimum(peakness, box_mean(peakness, opts["confidence_window"])), 0.0, 1.0)
         tr, info = (box, {}) if opts["aggregation"] == "box" else self._afva_tracker(progress)
         depth_raw, frac, ok = tr.locate(z, opts["interpolation"])
         aif = tr.blend(frac)
-        noise_var = self._noise.variance(box_mean(box.images[0].astype(np.float32), opts["window"]))
-        fine = self._peak(box, z, noise_var, 1)
+        noise_var = self._noise.variance(box_mean(box.images[0].astype(np.float32, copy=False), opts["window"]))
         coarse_depth, coarse_ok = self._coarse.locate(z, opts["interpolation"])[::2]
         small, shape = coarse_depth.shape[::-1], depth_raw.shape[::-1]
         coarse = self._peak(self._coarse, z, cv2.resize(noise_var, small, interpolation=cv2.INTER_AREA),
                             COARSE_FACTOR)
+        # A peak that the point's neighbourhood does not show on the coarse grid is no better than its chance
+        # of being noise there: a few pure-noise points always peak clearly at full resolution.
+        fine = self._peak(box, z, noise_var, 1,
+                          other_wrong=cv2.resize(coarse["wrong_peak"], shape, interpolation=cv2.INTER_NEAREST))
         # a linear blend of the coarse depth is only a measurement where the coarse points it mixes all are
         blend_ok = cv2.erode(coarse_ok.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
         coarse_sigma = cv2.resize(np.where(blend_ok, coarse["sigma_um"], np.inf).astype(np.float32, copy=False), shape,
@@ -562,16 +566,11 @@ class FocusAccumulator:
                                    interpolation=cv2.INTER_NEAREST)
         coarse_depth = cv2.resize(np.where(coarse_ok, coarse_depth, 0).astype(np.float32, copy=False), shape,
                                   interpolation=cv2.INTER_LINEAR)
-        # A peak that the point's neighbourhood does not show on the coarse grid is no better than its chance
-        # of being noise there: a few pure-noise points always peak clearly at full resolution.
         range_um = float(abs(z[-1] - z[0]))
-        wrong = np.maximum(fine["wrong_peak"], cv2.resize(coarse["wrong_peak"], shape,
-                                                          interpolation=cv2.INTER_NEAREST))
-        fit_um, second = fine["fit_um"], coarse["wrong_second"]
-        fine = np.sqrt(np.minimum(fit_um, range_um) ** 2 + wrong * range_um**2 / 12.0)
+        wrong, fit_um, second = fine["wrong_peak"], fine["fit_um"], coarse["wrong_second"]
         limit = opts["max_uncertainty_um"]
         limit = DEFAULT_MAX_UNCERTAINTY_STEPS * dz_um if limit is None else float(limit)
-        fine = np.where(ok, fine, np.inf)
+        fine = np.where(ok, fine["sigma_um"], np.inf)
         use_fine = ok & (fine <= limit)
         use_coarse = ~use_fine & np.isfinite(coarse_sigma) & (coarse_sigma <= limit) & (coarse_sigma < fine)
         valid = (use_fine | use_coarse) & (conf >= opts["min_confidence"])
@@ -582,7 +581,7 @@ class FocusAccumulator:
                                         second, shape, range_um)
         outliers = np.zeros(valid.shape, bool)
         if opts["refine"] and valid.any():
-            fallback = np.take(z.astype(np.float32), tr.index)
+            fallback = np.take(z.astype(np.float32, copy=False), tr.index)
             depth, outliers, jump = _refine(np.where(ok | use_coarse, raw, fallback), conf, valid, aif,
                                             self._dtype, dz_um, opts, use_coarse)
             kept = np.isfinite(depth)
@@ -611,10 +610,12 @@ class FocusAccumulator:
                            aggregation=info, uncertainty_um=np.where(final, sigma, np.float32(np.nan)),
                            scale=scale, rejection=rejection)
 
-    def _peak(self, tr: _PeakTracker, z: np.ndarray, noise_var: np.ndarray, factor: int) -> dict[str, np.ndarray]:
+    def _peak(self, tr: _PeakTracker, z: np.ndarray, noise_var: np.ndarray, factor: int,
+              other_wrong: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Uncertainty of the tracker's peaks, :func:`processing.uncertainty.peak_uncertainty` with the +-1
         neighbours."""
         return peak_uncertainty(tr.best, tr.around[-1], tr.around[1], tr.total, tr.count, noise_var, second=tr.second,
+                                other_wrong=other_wrong,
                                 measure=self.options["measure"], window=self.options["window"], factor=factor,
                                 intensity_scale=intensity_scale(self._dtype),
                                 spacing_um=float(np.median(np.abs(np.diff(z)))), range_um=float(abs(z[-1] - z[0])),
@@ -661,7 +662,7 @@ def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarra
     """
     weights = conf * valid
     with np.errstate(divide="ignore", invalid="ignore"):  # the fill's window is the median's
-        fill = box_mean(np.where(valid, raw, 0.0).astype(np.float32) * weights, 5) / box_mean(weights, 5)
+        fill = box_mean(np.where(valid, raw, 0.0).astype(np.float32, copy=False) * weights, 5) / box_mean(weights, 5)
     filled = np.where(valid | ~np.isfinite(fill), raw, fill).astype(np.float32, copy=False)
     med = cv2.medianBlur(filled, 5)
     outliers = np.zeros(valid.shape, bool)
@@ -695,11 +696,11 @@ def _unmeasured_reasons(valid: np.ndarray, usable: np.ndarray, index: np.ndarray
                         fit_um: np.ndarray, wrong: np.ndarray, second: np.ndarray, size_wh: tuple[int, int],
                         range_um: float) -> np.ndarray:
     """The rejection map before refinement (``REJECTION_CODES``): 0 where ``valid``; a peak at the sweep's ends
-    that stands out of the curve's floor; an uncertainty over the limit (``usable`` False: neither the point nor its coarse cell within it) by its
-    larger part: the three-point fit's noise ``fit_um`` (no contrast) or the wrong-peak bound ``wrong``, which is
-    multimodal where at least half of it is the coarse cell's second-mode probability ``second`` (coarse grid,
-    upsampled to ``size_wh``); a flat curve (no vertex, ``ok`` False) has no contrast; a usable point that is
-    not ``valid`` is below ``min_confidence``."""
+    that stands out of the curve's floor; an uncertainty over the limit (``usable`` False: neither the point nor
+    its coarse cell within it) by its larger part: the three-point fit's noise ``fit_um`` (no contrast) or the
+    wrong-peak bound ``wrong``, which is multimodal where at least half of it is the coarse cell's second-mode
+    probability ``second`` (coarse grid, upsampled to ``size_wh``); a flat curve (no vertex, ``ok`` False) has no
+    contrast; a usable point that is not ``valid`` is below ``min_confidence``."""
     rejection = np.zeros(valid.shape, np.uint8)
     bad = ~valid
     if not bad.any():

@@ -83,7 +83,7 @@ def unit_noise(measure: str, window: int, factor: int = 1) -> tuple[float, float
     from ``NOISE_POWER``.
     """
     rng = np.random.default_rng(12345)
-    noise = rng.standard_normal((512, 512)).astype(np.float32)
+    noise = rng.standard_normal((512, 512)).astype(np.float32, copy=False)
     f = focus_measure(noise, measure, window)
     if factor > 1:
         f = coarse_focus(f, factor)
@@ -121,7 +121,7 @@ class SensorNoise:
             else:
                 lo, hi = 0.0, float(np.iinfo(image.dtype).max) + 1.0
             self._lo, self._span = lo, max(hi - lo, 1e-12) * (1.0 + 1e-6)
-        rows = image[self._rows].astype(np.float32).reshape(-1, 3, image.shape[1])
+        rows = image[self._rows].astype(np.float32, copy=False).reshape(-1, 3, image.shape[1])
         if self._prev is not None:
             d = rows - self._prev
             dy = d[:, 0] - 2.0 * d[:, 1] + d[:, 2]
@@ -159,13 +159,13 @@ class SensorNoise:
     def variance(self, intensity: np.ndarray) -> np.ndarray:
         """Noise variance (image units squared) at the given intensities, float32."""
         a, b = self.model()
-        return (np.float32(a) + np.float32(b) * np.asarray(intensity, np.float32)).astype(np.float32)
+        return (np.float32(a) + np.float32(b) * np.asarray(intensity, np.float32)).astype(np.float32, copy=False)
 
 
 def _noise_gain(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``2 v / q``, the cross term's factor of :func:`measure_variance` (0 for a noiseless camera, q = 0)."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(q > 0, 2.0 * v / q, 0.0).astype(np.float32)
+        return np.where(q > 0, 2.0 * v / q, 0.0).astype(np.float32, copy=False)
 
 
 def measure_variance(f: np.ndarray, q: np.ndarray, v: np.ndarray, gain: np.ndarray | None = None) -> np.ndarray:
@@ -241,8 +241,8 @@ def wrong_peak_probability(f0: np.ndarray, floor: np.ndarray, var0: np.ndarray, 
 
 
 def peak_uncertainty(best: np.ndarray, f_lo: np.ndarray, f_hi: np.ndarray, total: np.ndarray,
-                     count: int, noise_var: np.ndarray, *, second: np.ndarray | None = None, measure: str,
-                     window: int,
+                     count: int, noise_var: np.ndarray, *, second: np.ndarray | None = None,
+                     other_wrong: np.ndarray | None = None, measure: str, window: int,
                      factor: int, intensity_scale: float, spacing_um: float, range_um: float,
                      gaussian: bool) -> dict[str, np.ndarray]:
     """Height uncertainty of focus-curve peaks, element-wise.
@@ -259,6 +259,9 @@ def peak_uncertainty(best: np.ndarray, f_lo: np.ndarray, f_hi: np.ndarray, total
         The curve's runner-up, its highest value more than two slices from the peak (a second mode), if
         tracked: the chance that it is the true peak, ``Q((best - second) / sqrt(var0 + var2))``, adds to the
         wrong-peak bound (multimodality).
+    other_wrong
+        Another estimate of the same points' wrong-peak probability (shape from focus: their coarse cell's); the
+        larger of the two is used.
     measure, window, factor
         The focus measure, its window and the coarse-grid factor (1: full resolution), for :func:`unit_noise`.
     intensity_scale
@@ -305,9 +308,12 @@ def peak_uncertainty(best: np.ndarray, f_lo: np.ndarray, f_hi: np.ndarray, total
         f2 = np.asarray(second, np.float32)
         modes = wrong_peak_probability(best, f2, var0, measure_variance(f2, q, v, gain), 1)
         wrong = np.minimum(1.0, wrong + modes)
+    if other_wrong is not None:
+        wrong = np.maximum(wrong, other_wrong)
     sigma = np.sqrt(np.minimum(fit, range_um) ** 2 + wrong * range_um**2 / 12.0)
-    return dict(sigma_um=sigma.astype(np.float32), fit_um=fit.astype(np.float32),
-                wrong_peak=wrong.astype(np.float32), floor=floor.astype(np.float32), wrong_second=modes)
+    return dict(sigma_um=sigma.astype(np.float32, copy=False), fit_um=fit.astype(np.float32, copy=False),
+                wrong_peak=wrong.astype(np.float32, copy=False), floor=floor.astype(np.float32, copy=False),
+                wrong_second=modes)
 
 
 # Weights of the refined map's uncertainty (refined_uncertainty), fitted on the training textures of
@@ -327,7 +333,7 @@ _MIN_SUPPORT = 0.25  # share of the agreement window that must hold measured poi
 def window_stds(values: np.ndarray, measured: np.ndarray, windows: tuple[int, ...]) -> list[np.ndarray]:
     """Standard deviation of ``values`` over the ``measured`` points (bool) of each box in ``windows`` (0 where
     a box holds none), float32; the boxes share the masked values and their squares."""
-    weights = measured.astype(np.float32)
+    weights = measured.astype(np.float32, copy=False)
     v = np.where(measured, values, np.float32(0.0)).astype(np.float32, copy=False)
     # with 0/1 weights, v * w == v and v * v * w == v * v exactly, so the weighted moments need no products
     squares = v * v
@@ -350,7 +356,7 @@ def _agreement(raw_um: np.ndarray, refined_um: np.ndarray, measured: np.ndarray)
     """RMS of ``raw_um - refined_um`` over the ``measured`` points of each ``_AGREEMENT_WINDOW`` box, and the
     share of the box that they fill."""
     diff = np.where(measured, raw_um - refined_um, np.float32(0.0)).astype(np.float32, copy=False)
-    support = box_mean(measured.astype(np.float32), _AGREEMENT_WINDOW)
+    support = box_mean(measured.astype(np.float32, copy=False), _AGREEMENT_WINDOW)
     with np.errstate(divide="ignore", invalid="ignore"):
         diff *= diff
         agreement = box_mean(diff, _AGREEMENT_WINDOW)
@@ -394,4 +400,5 @@ def refined_uncertainty(sigma_um: np.ndarray, raw_um: np.ndarray, refined_um: np
     # A point that too few neighbours confirm has no agreement to show; on pure noise a few such points always
     # peak clearly by chance (the measure's noise has a heavier tail than the Gaussian bound assumes).
     confirmed = measured & (support >= _MIN_SUPPORT)
-    return np.where(confirmed, np.sqrt(total, out=total), np.where(measured, np.inf, np.nan)).astype(np.float32)
+    sigma = np.where(confirmed, np.sqrt(total, out=total), np.where(measured, np.inf, np.nan))
+    return sigma.astype(np.float32, copy=False)
