@@ -140,6 +140,20 @@ def peak_offset(u_lo, u_hi, e_lo, e_hi):
     return off, ok
 
 
+def slice_table(table: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``table[index]``: a per-slice value (float32 or uint8 table) at each pixel's slice ``index``.
+
+    For a frame of a sweep of at most 256 slices this is ``cv2.LUT`` on the index as 8 bit, a vectorised lookup
+    several times faster than numpy's gather with its conversion of the index to ``intp``; the values are the
+    same.
+    """
+    if index.ndim == 2 and table.size <= 256:
+        lut = np.zeros(256, table.dtype)
+        lut[:table.size] = table
+        return cv2.LUT(index.astype(np.uint8), lut)
+    return np.take(table, index.astype(np.intp))
+
+
 def locate_peak(index: np.ndarray, best: np.ndarray, around: dict[int, np.ndarray], z: np.ndarray,
                 interpolation: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sub-step peak position from the winning slice and the focus values next to it.
@@ -178,18 +192,17 @@ def locate_peak(index: np.ndarray, best: np.ndarray, around: dict[int, np.ndarra
     z0_t = zr[kc]
     tables = dict(z0=z0_t, u_lo=zr[np.clip(kc - d_t, 0, K - 1)] - z0_t, u_hi=zr[np.clip(kc + d_t, 0, K - 1)] - z0_t,
                   step_hi=zr[kc + 1] - z0_t, step_lo=z0_t - zr[kc - 1])
-    idx = index.astype(np.intp)
     # A table that is the same for every slice (the spacings of a uniform sweep) is used as a scalar, which
     # spares a whole-frame gather and keeps the arithmetic the same for every pixel.
-    at = {name: np.float32(t[0]) if name != "z0" and (t == t[0]).all() else np.take(t.astype(np.float32), idx)
+    at = {name: np.float32(t[0]) if name != "z0" and (t == t[0]).all() else slice_table(t.astype(np.float32), index)
           for name, t in tables.items()}
     interior = (index > 0) & (index < K - 1)
     z_ref = np.float32(z[0])
     if interpolation == "none":
         depth = np.where(interior, at["z0"] + z_ref, np.nan).astype(np.float32, copy=False)
-        return depth, np.zeros(idx.shape), interior
+        return depth, np.zeros(index.shape), interior
     if s > 1:
-        wide = np.take(wide_t, idx)
+        wide = slice_table(wide_t.view(np.uint8), index).view(bool)
         f_lo = np.where(wide, around[-s], around[-1])
         f_hi = np.where(wide, around[s], around[1])
     else:
@@ -581,7 +594,7 @@ class FocusAccumulator:
                                         second, shape, range_um)
         outliers = np.zeros(valid.shape, bool)
         if opts["refine"] and valid.any():
-            fallback = np.take(z.astype(np.float32, copy=False), tr.index)
+            fallback = slice_table(z.astype(np.float32), tr.index)
             depth, outliers, jump = _refine(np.where(ok | use_coarse, raw, fallback), conf, valid, aif,
                                             self._dtype, dz_um, opts, use_coarse)
             kept = np.isfinite(depth)
