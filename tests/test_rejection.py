@@ -13,7 +13,7 @@ import pytest
 import tifffile
 
 from processing._box import box_mean
-from processing.sff import REJECTION, REJECTION_CODES, FocusAccumulator, rejection_counts, shape_from_focus
+from processing.sff import REJECTION, REJECTION_CODES, rejection_counts, shape_from_focus
 from tests.test_sff import synthetic_stack
 
 Z = np.arange(0.0, 25.0, 2.0)  # 13 slices, 2 µm apart
@@ -118,14 +118,6 @@ def test_points_below_min_confidence_say_so():
     assert low.any() and (res.confidence[low] < 0.75).all()
     # every point below the threshold is rejected for it, none for anything else here
     assert np.array_equal(low, res.confidence < 0.75)
-
-
-def test_streamed_and_batch_rejection_maps_are_identical():
-    stack = synthetic_stack(Z, np.where(COLS < 40, 6.0, 27.0), shape=SHAPE)
-    acc = FocusAccumulator()
-    for image, z in zip(stack, Z):
-        acc.add(image, z)
-    assert np.array_equal(acc.result().rejection, shape_from_focus(stack, Z).rejection)
 
 
 def test_docs_table_lists_every_code_once():

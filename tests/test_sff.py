@@ -15,7 +15,7 @@ import pytest
 
 from processing.focus import MEASURES, focus_measure
 from processing.guided import guided_filter
-from processing.sff import FocusAccumulator, locate_peak, shape_from_focus
+from processing.sff import FocusAccumulator, locate_peak, shape_from_focus, slice_table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from bench_focus import textbook_shape_from_focus  # noqa: E402
@@ -122,6 +122,18 @@ def test_peaks_at_the_ends_of_the_sweep_are_invalid():
     assert (res.index == 5).mean() > 0.9
 
 
+@pytest.mark.parametrize("n_slices", [40, 256, 300])
+def test_slice_tables_are_looked_up_exactly_on_frames_and_points(n_slices):
+    # cv2.LUT on frames of sweeps up to 256 slices, numpy's gather beyond and for 1-D point arrays: the same values
+    rng = np.random.default_rng(2)
+    table = rng.normal(0.0, 100.0, n_slices).astype(np.float32)
+    index = rng.integers(0, n_slices, (37, 53)).astype(np.uint16)
+    np.testing.assert_array_equal(slice_table(table, index), table[index])
+    np.testing.assert_array_equal(slice_table(table, index[0]), table[index[0]])
+    flags = table > 0
+    np.testing.assert_array_equal(slice_table(flags.view(np.uint8), index).view(bool), flags[index])
+
+
 # --- accumulator and batch ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("options", [{}, TEXTBOOK, dict(interp_step=2, measure="sml", window=7)])
@@ -135,7 +147,8 @@ def test_batch_and_accumulator_give_identical_results(options):
     for image, zk in zip(stack, z):
         acc.add(image, zk)
     single = acc.result()
-    for name in ("depth_um", "confidence", "all_in_focus", "index", "depth_raw_um", "uncertainty_um", "scale"):
+    for name in ("depth_um", "confidence", "all_in_focus", "index", "depth_raw_um", "uncertainty_um", "scale",
+                 "rejection"):
         np.testing.assert_array_equal(getattr(batch, name), getattr(single, name), err_msg=name)
     assert batch.options == single.options
 
