@@ -127,6 +127,33 @@ class OpticsConfig(_Section):
         return self.sensor_pixel_um / self.magnification
 
 
+class JobStoreConfig(_Section):
+    """Where the job queue and the records live, and which of its jobs this service instance runs."""
+
+    url: str | None = Field(None, description="sqlite:///FILE or postgresql://USER@HOST/DB (shared by several "
+                                              "instances); None: omm3d.sqlite in the data directory. No password "
+                                              "here (GET /config shows it): libpq's ~/.pgpass or PGPASSWORD.")
+    head: str = Field("default", min_length=1, description="The head this instance's hardware jobs are for.")
+    hardware: bool = Field(True, description="This instance owns the head and runs its hardware jobs; false: a "
+                                             "processing-only instance.")
+    offline: bool = Field(True, description="This instance runs processing jobs (process, reprocess) of any head.")
+    instance: str | None = Field(None, description="This instance's id, stable across restarts; None: host name "
+                                                   "and data directory.")
+    lease_s: float = Field(30.0, gt=0, description="A running job is marked interrupted when its instance has not "
+                                                   "renewed its lease for this long (crashed, or cut off).")
+
+    @model_validator(mode="after")
+    def _check(self) -> "JobStoreConfig":
+        if self.url is not None:
+            scheme, _, rest = self.url.partition("://")
+            if scheme.split("+")[0] not in ("sqlite", "postgresql"):
+                raise ValueError(f"jobstore.url: {self.url!r} is neither sqlite:///FILE nor postgresql://...")
+            if ":" in rest.split("@")[0] and "@" in rest:
+                raise ValueError("jobstore.url: no password in the URL (the configuration is readable over the "
+                                 "API); put it in ~/.pgpass or PGPASSWORD")
+        return self
+
+
 class SimulatorConfig(_Section):
     """The simulated instrument: what is under the lens and how the machine shakes. Used by simulated backends."""
 
@@ -157,6 +184,7 @@ class InstrumentConfig(_Section):
     optics: OpticsConfig = OpticsConfig()
     simulator: SimulatorConfig = SimulatorConfig()
     calibration: CalibrationConfig = CalibrationConfig()
+    jobstore: JobStoreConfig = JobStoreConfig()
 
 
 class ConfigError(ValueError):

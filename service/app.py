@@ -16,7 +16,7 @@ from service.deps import Service
 from service.events import EventBus
 from service.files import DataDir
 from service.limits import DEFAULT_MAX_JSON_BYTES, FailureThrottle, RequestGate
-from service.queue import JobQueue
+from service.queue import JobQueue, configured_lanes
 from service.stacks import DEFAULT_MAX_STACK_PIXELS
 from service.routers import calibrations, evaluations, health, jobs, keys, uploads
 from service.routers import programs as program_routes
@@ -51,10 +51,11 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
     ``max_upload_bytes`` caps an upload's request, ``max_json_bytes`` every other request's body,
     ``max_stack_pixels`` what an uploaded stack may decode to (:func:`service.stacks.inspect_stack`); ``throttle``
     decides how many failed authentications a client may make (:class:`service.limits.FailureThrottle`)."""
-    store = Store(data_dir)
+    jobstore = instrument.config.jobstore
+    store = Store.configured(data_dir, jobstore)
     data = DataDir(data_dir)
     bus = EventBus()
-    job_queue = JobQueue(store, data, instrument, bus)
+    job_queue = JobQueue(store, data, instrument, bus, lanes=configured_lanes(jobstore), lease_s=jobstore.lease_s)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

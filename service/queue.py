@@ -4,6 +4,11 @@ Two worker threads take jobs from the store in submission order, each from its *
 the jobs that need the instrument (one at a time: it holds :meth:`Instrument.session` while acquiring), the
 *offline* worker the jobs that only process stored data. What a job does is its kind's (:mod:`service.kinds`).
 
+Several service instances may share one store (PostgreSQL): each runs the hardware jobs of the head it owns (one
+instance per head, :meth:`Store.claim_head`) and, if configured, offline jobs of any head. A heartbeat thread
+renews the leases of the jobs this instance runs, passes on cancel requests made through other instances, and
+marks interrupted the running jobs of instances whose leases expired.
+
 State changes and progress go to the store (so they survive a restart) and to the event bus (for SSE).
 """
 
@@ -13,11 +18,12 @@ import logging
 import threading
 import time
 import traceback
-from typing import Callable
+from typing import Callable, Iterable
 
 from pydantic import TypeAdapter
 
 from api_schemas import JobSpec
+from drivers.config import JobStoreConfig
 from drivers.instrument import Instrument
 from service.acquire import JobCancelled
 from service.calibrations import MlaCalibrations
@@ -26,10 +32,16 @@ from service.files import DataDir
 from service.kinds import KINDS, LANES
 from service.kinds.common import ACQUISITION_SHARE
 from service.pipeline import HeightMap, ProgressCallback
-from service.store import JobRecord, ResultRecord, Store
+from service.store import DEFAULT_LEASE_S, JobRecord, ResultRecord, Store
 
 log = logging.getLogger("omm3d.queue")
 SPEC = TypeAdapter(JobSpec)
+HEARTBEAT_MAX_S = 1.0
+"""The longest pause between heartbeats: also how late a cancel made through another instance arrives."""
+
+
+class HeadInUse(RuntimeError):
+    """Another live instance runs this head's hardware jobs."""
 
 
 class JobContext:
@@ -92,11 +104,20 @@ class JobContext:
         # its first outcome stands and was announced then.
 
 
-class JobQueue:
-    """Runs the jobs of ``store`` on ``instrument``, writing under ``data``."""
+def configured_lanes(config: JobStoreConfig) -> tuple[str, ...]:
+    """The lanes a service instance runs by its ``[jobstore]`` section."""
+    return tuple(lane for lane, on in (("hardware", config.hardware), ("offline", config.offline)) if on)
 
-    def __init__(self, store: Store, data: DataDir, instrument: Instrument, bus: EventBus) -> None:
+
+class JobQueue:
+    """Runs the jobs of ``store`` on ``instrument``, writing under ``data``: those of ``lanes`` (the hardware lane
+    for the store's head only), each held with a lease of ``lease_s`` that a heartbeat renews."""
+
+    def __init__(self, store: Store, data: DataDir, instrument: Instrument, bus: EventBus, *,
+                 lanes: Iterable[str] = LANES, lease_s: float = DEFAULT_LEASE_S) -> None:
         self.store = store
+        self.lanes = tuple(lanes)
+        self.lease_s = lease_s
         self.data = data
         self.instrument = instrument
         self.bus = bus
@@ -106,25 +127,41 @@ class JobQueue:
         self._running: dict[str, JobContext] = {}
         self._running_lock = threading.Lock()
         self._threads: list[threading.Thread] = []
+        self._halt = threading.Event()
         self.interrupted_at_start: list[str] = []
 
     # -- lifecycle -------------------------------------------------------------------------------------------
     def start(self) -> None:
+        """Take the head (:class:`HeadInUse` if another live instance has it), interrupt what this instance ran
+        before it stopped, and start the workers and the heartbeat."""
+        if "hardware" in self.lanes:
+            holder = self.store.claim_head(self.store.head, self.lease_s)
+            if holder is not None:
+                raise HeadInUse(f"jobstore.head: head {self.store.head!r} is run by instance {holder!r}; stop it "
+                                f"first (or wait {self.lease_s:g} s after it crashed), or make this instance "
+                                f"processing-only (jobstore.hardware = false)")
         self.interrupted_at_start = self.store.interrupt_running()
         for job_id in self.interrupted_at_start:
-            log.warning("job %s was running when the service stopped: now interrupted", job_id)
-        for lane in LANES:
-            thread = threading.Thread(target=self._work, args=(lane,), name=f"omm3d-{lane}", daemon=True)
-            thread.start()
-            self._threads.append(thread)
+            log.warning("job %s was running when its service instance stopped: now interrupted", job_id)
+        for lane in self.lanes:
+            self._thread(self._work, lane, lane)
+        self._thread(self._heartbeat, "heartbeat")
+
+    def _thread(self, target: Callable, name: str, *args: object) -> None:
+        thread = threading.Thread(target=target, args=args, name=f"omm3d-{name}", daemon=True)
+        thread.start()
+        self._threads.append(thread)
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """Stop taking jobs; a running job stops at its next slice and is recorded as ``interrupted``."""
         self.stopping = True
+        self._halt.set()
         self.wake()
         deadline = time.monotonic() + timeout_s
         for thread in self._threads:
             thread.join(max(0.0, deadline - time.monotonic()))
+        if "hardware" in self.lanes and not any(thread.is_alive() for thread in self._threads):
+            self.store.release_head(self.store.head)
 
     def wake(self) -> None:
         with self._wake:
@@ -139,6 +176,8 @@ class JobQueue:
             context.cancel_requested.set()
             return self.store.job(job_id)
         job = self.store.finish(job_id, "cancelled", "cancelled before it started", from_states=("queued",))
+        if job.state == "running":  # on another instance (or claimed here just now): the heartbeat passes it on
+            return self.store.request_cancel(job_id)
         self.publish(job_id, "state", job.error)
         return job
 
@@ -154,7 +193,7 @@ class JobQueue:
         while not self.stopping:
             # While the emergency stop is latched nothing moves: hardware jobs wait in the queue until reset.
             job = None if lane == "hardware" and self.instrument.emergency_stopped else self.store.claim_next(
-                lane=lane)
+                lane=lane, head=self.store.head if lane == "hardware" else None, lease_s=self.lease_s)
             if job is None:
                 with self._wake:
                     self._wake.wait(timeout=0.5)
@@ -168,6 +207,27 @@ class JobQueue:
             except Exception as exc:  # a bug must fail the job loudly, not kill the worker
                 log.error("job %s: %s", job.id, traceback.format_exc())
                 context.finish("failed", f"internal error: {type(exc).__name__}: {exc}")
+
+    def _heartbeat(self) -> None:
+        interval = min(self.lease_s / 4, HEARTBEAT_MAX_S)
+        while not self._halt.wait(interval):
+            try:
+                self._beat()
+            except Exception:  # the database may be away for a moment: try again at the next beat
+                log.error("heartbeat: %s", traceback.format_exc())
+
+    def _beat(self) -> None:
+        # The contexts are taken before the renewal: each was claimed (committed) before it, so one missing from
+        # the renewed jobs was interrupted by another instance after this one's lease ran out. It stops.
+        with self._running_lock:
+            running = dict(self._running)
+        renewed, cancels = self.store.heartbeat(self.lease_s)
+        for job_id, context in running.items():
+            if job_id in cancels or job_id not in renewed:
+                context.cancel_requested.set()
+        for job_id in self.store.interrupt_expired():
+            log.warning("job %s: its instance stopped renewing its lease: now interrupted", job_id)
+            self.publish(job_id, "state", self.store.job(job_id).error)
 
     def _forget(self, job_id: str) -> None:
         with self._running_lock:

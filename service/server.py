@@ -9,7 +9,7 @@ import socket
 import uvicorn
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
-from drivers.config import load_config
+from drivers.config import JobStoreConfig, load_config
 from drivers.instrument import Instrument
 from service.app import DEFAULT_MAX_UPLOAD_BYTES, create_app
 from service.auth import issue_key
@@ -46,7 +46,7 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
     lock_data_dir(data_dir)  # held until the process exits
     os.chmod(data_dir, 0o700)
     instrument = Instrument.from_config(load_config(config_path))
-    key = _rotate_startup_key(data_dir) if startup_key else None
+    key = _rotate_startup_key(data_dir, instrument.config.jobstore) if startup_key else None
     app = create_app(instrument, data_dir, max_upload_bytes=max_upload_bytes)
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     print(f"omm3d: serving {instrument.config.name!r} at http://{host}:{port} (API docs at /docs), "
@@ -79,13 +79,15 @@ def default_allowed_hosts(host: str) -> list[str]:
     return sorted(name.lower() for name in names if name)
 
 
-def _rotate_startup_key(data_dir: str) -> str:
-    store = Store(data_dir)
+def _rotate_startup_key(data_dir: str, jobstore: JobStoreConfig) -> str:
+    store = Store.configured(data_dir, jobstore)
+    # Instances sharing a database each rotate their own startup key, not each other's.
+    label = STARTUP_KEY_LABEL if store.backend == "sqlite" else f"{STARTUP_KEY_LABEL} {store.instance}"
     try:
         for old in store.keys():
-            if old.label == STARTUP_KEY_LABEL and old.revoked_at is None:
+            if old.label == label and old.revoked_at is None:
                 store.revoke_key(old.id)
-        key, _ = issue_key(store, "admin", STARTUP_KEY_LABEL)
+        key, _ = issue_key(store, "admin", label)
         return key
     finally:
         store.close()

@@ -1,25 +1,49 @@
-"""The SQLite store: job lifecycle, idempotency, restart semantics, keys; and atomic file writes."""
+"""The job store on both backends (SQLite and a real PostgreSQL server): job lifecycle, idempotency, restart
+semantics, leases and heads, results, uploads, keys, migrations; and atomic file writes."""
 
 from __future__ import annotations
 
 import os
 import sqlite3
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
+import sqlalchemy as sa
 
 from service.auth import AuthError, authenticate, create_key, issue_key, list_keys, require_role, revoke_key
 from service.files import DataDir, atomic_path, safe_name
-from service.store import IdempotencyConflict, Store
+from service.store import IdempotencyConflict, ResultRecord, Store, UploadRecord, schema, sqlite_url
+from tests.postgres_support import postgres  # noqa: F401 (the session's server, a fixture)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def open_store(request, tmp_path):
+    """Opens a store on this test's database (the same one each call, as a restarted service would)."""
+    url = None
+    if request.param == "postgresql":
+        server = request.getfixturevalue("postgres")
+        url = server.database()
+    opened = []
+
+    def open_(**kwargs) -> Store:
+        opened.append(Store(tmp_path, url, **kwargs))
+        return opened[-1]
+    open_.url = url or sqlite_url(tmp_path)
+    yield open_
+    for s in opened:
+        s.close()
+    if url is not None:
+        server.drop(url)
 
 
 @pytest.fixture()
-def store(tmp_path):
-    s = Store(tmp_path)
-    yield s
-    s.close()
+def store(open_store):
+    return open_store()
 
 
-def test_database_is_in_wal_mode(store, tmp_path):
+def test_the_default_store_is_the_data_directorys_sqlite_file_in_wal_mode(tmp_path):
+    Store(tmp_path).close()
     mode = sqlite3.connect(tmp_path / "omm3d.sqlite").execute("PRAGMA journal_mode").fetchone()[0]
     assert mode == "wal"
 
@@ -80,19 +104,124 @@ def test_idempotency_returns_the_first_job_and_refuses_a_different_body(store):
     assert store.list_jobs()[1] == 2
 
 
-def test_restart_interrupts_running_jobs_and_keeps_queued_ones(tmp_path):
-    first = Store(tmp_path)
+def test_restart_interrupts_running_jobs_and_keeps_queued_ones(open_store):
+    first = open_store()
     running, _ = first.create_job("zsweep", {})
     queued, _ = first.create_job("zsweep", {})
     first.claim_next({"zsweep"})
     first.set_progress(running.id, "acquiring", 3, 10, 0.27)
     first.close()
-    second = Store(tmp_path)
+    second = open_store()
     assert second.interrupt_running() == [running.id]
     record = second.job(running.id)
     assert record.state == "interrupted" and "raw data" in record.error and record.done == 3
     assert second.job(queued.id).state == "queued"
-    second.close()
+
+
+def test_hardware_jobs_are_claimed_for_their_head_only(open_store):
+    cell_1, cell_2 = open_store(head="cell-1", instance="a"), open_store(head="cell-2", instance="b")
+    first, _ = cell_1.create_job("zsweep", {}, lane="hardware")
+    second, _ = cell_2.create_job("zsweep", {}, lane="hardware")
+    offline, _ = cell_2.create_job("process", {}, lane="offline")
+    claimed = cell_2.claim_next(lane="hardware", head="cell-2")  # its head's oldest, not the oldest of the lane
+    assert (claimed.id, claimed.head, claimed.owner) == (second.id, "cell-2", "b")
+    assert cell_2.claim_next(lane="hardware", head="cell-2") is None
+    assert cell_1.claim_next(lane="offline").id == offline.id  # offline jobs: any instance, whatever the head
+    assert (cell_1.job(offline.id).head, cell_1.job(offline.id).owner) == ("cell-2", "a")
+    assert cell_1.claim_next(lane="hardware", head="cell-1").id == first.id
+
+
+def test_a_restart_interrupts_only_this_instances_jobs(open_store):
+    a, b = open_store(instance="a"), open_store(instance="b")
+    mine, _ = b.create_job("zsweep", {})
+    theirs, _ = a.create_job("zsweep", {})
+    b.claim_next({"zsweep"})
+    a.claim_next({"zsweep"})
+    b.close()
+    assert open_store(instance="b").interrupt_running() == [mine.id]
+    assert a.job(theirs.id).state == "running"  # its lease (30 s) holds: instance a is alive
+
+
+def test_an_expired_lease_interrupts_the_job_a_renewed_one_does_not(open_store):
+    a, b = open_store(instance="a"), open_store(instance="b")
+    kept, _ = a.create_job("zsweep", {})
+    lost, _ = a.create_job("zsweep", {})
+    a.claim_next({"zsweep"}, lease_s=0.5)
+    b.claim_next({"zsweep"}, lease_s=0.5)
+    for _ in range(8):  # a renews its job's lease for 0.8 s, b does not (it "crashed")
+        assert a.heartbeat(lease_s=0.5) == ({kept.id}, set())
+        time.sleep(0.1)
+    assert a.interrupt_expired() == [lost.id]
+    assert a.job(kept.id).state == "running"
+    record = b.job(lost.id)
+    assert record.state == "interrupted" and record.finished_at is not None
+    assert record.error == "the service instance b running the job stopped renewing its lease; raw data gathered " \
+                           "so far is kept"
+    assert b.heartbeat() == (set(), set())  # b, back, finds it no longer holds the job
+
+
+def test_a_cancel_request_reaches_the_running_instance_through_its_heartbeat(open_store):
+    a, b = open_store(instance="a"), open_store(instance="b")
+    job, _ = a.create_job("zsweep", {})
+    a.claim_next({"zsweep"})
+    assert b.request_cancel(job.id).state == "running"
+    assert a.heartbeat() == ({job.id}, {job.id})
+    queued, _ = a.create_job("zsweep", {})
+    assert b.request_cancel(queued.id).state == "queued"  # only a running job is asked; a queued one is cancelled
+
+
+def test_one_instance_owns_a_head(open_store):
+    a, b = open_store(instance="a"), open_store(instance="b")
+    assert a.claim_head("cell-1") is None and a.claim_head("cell-1") is None  # again, as after a restart
+    assert b.claim_head("cell-1") == "a"
+    a.release_head("cell-1")
+    assert b.claim_head("cell-1") is None and a.claim_head("cell-1") == "b"
+    assert a.claim_head("cell-2", lease_s=0.2) is None
+    time.sleep(0.4)  # a crashed: its lease on cell-2 ran out
+    assert b.claim_head("cell-2") is None
+
+
+def test_concurrent_instances_share_idempotency_keys_and_program_versions(open_store):
+    stores = [open_store(instance=f"i{n}") for n in range(4)]
+
+    def submit(n: int):
+        store = stores[n % 4]
+        job, created = store.create_job("zsweep", {"n": 1}, idempotency=("key1", f"retry-{n // 4}", "hash"))
+        program, new = store.add_program_version("flatness", "sha-1", {"steps": []}, f"file:{n}")
+        return job.id, created, program.version, new
+    with ThreadPoolExecutor(8) as pool:
+        outcomes = list(pool.map(submit, range(40)))
+    assert all(len({job_id for job_id, *_ in outcomes[n:n + 4]}) == 1 for n in range(0, 40, 4))
+    assert sum(created for _, created, *_ in outcomes) == 10
+    assert stores[0].list_jobs()[1] == 10
+    assert {o[2] for o in outcomes} == {1} and sum(o[3] for o in outcomes) == 1
+
+
+def test_results_uploads_and_keys_round_trip(store):
+    first = ResultRecord("j_0123456789ab", "depth.tiff", "image/tiff", 10, "aa", "heights")
+    store.add_result(first)
+    store.add_result(ResultRecord("j_0123456789ab", "depth.tiff", "image/tiff", 12, "bb", "heights, again"))
+    store.add_result(ResultRecord("j_0123456789ab", "all_in_focus.png", "image/png", 3, "cc"))
+    assert [(r.name, r.size_bytes, r.sha256) for r in store.results(first.job_id)] == [
+        ("all_in_focus.png", 3, "cc"), ("depth.tiff", 12, "bb")]  # written again: the record replaced
+    upload = UploadRecord("u_0123456789ab", "stack.tiff", "tiff", 5 << 30, "dd", [11, 120, 160], "uint8", 2.5)
+    store.add_upload(upload)
+    assert store.upload(upload.id) == upload and store.upload("u_000000000000") is None
+    key, record = issue_key(store, "viewer", "dashboard")
+    assert store.keys() == [record] and authenticate(store, key) == record
+    assert store.revoke_key(record.id) and not store.revoke_key(record.id)
+
+
+def test_the_schema_version_is_recorded_and_a_newer_database_is_refused(open_store):
+    open_store().close()
+    engine = sa.create_engine(open_store.url.replace("postgresql://", "postgresql+psycopg://"))
+    with engine.begin() as conn:
+        assert conn.execute(sa.select(schema.schema_version.c.version)).scalars().all() == [schema.SCHEMA_VERSION]
+        conn.execute(schema.schema_version.update().values(version=schema.SCHEMA_VERSION + 1))
+    engine.dispose()
+    with pytest.raises(schema.SchemaTooNew, match=f"jobstore.url: the database has schema version "
+                                                  f"{schema.SCHEMA_VERSION + 1}, newer than this omm3d's"):
+        open_store()
 
 
 def test_listing_filters_and_pages_newest_first(store):

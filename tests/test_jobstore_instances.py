@@ -1,0 +1,157 @@
+"""Several service instances on one PostgreSQL job store (a real server, tests/postgres_support.py): a head instance
+and a processing-only one share the queue; each job runs exactly once, none is lost, hardware jobs run only on the
+instance that owns their head, and a crashed instance's running job is marked interrupted by another."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+import tifffile
+
+from drivers.config import load_config
+from drivers.instrument import Instrument
+from service.events import EventBus
+from service.files import DataDir
+from service.queue import HeadInUse, JobQueue
+from service.store import Store, UploadRecord
+from tests.postgres_support import postgres  # noqa: F401 (the session's server, a fixture)
+from tests.test_api_support import wait_for, write_config
+
+SAMPLE = Path(__file__).resolve().parents[1] / "docs" / "samples" / "step-30um.tiff"
+SAMPLE_Z_UM = [-10 + 5 * i for i in range(11)]  # docs/samples/make_samples.py's heights
+LEASE_S = 1.0
+
+
+class RecordingBus(EventBus):
+    """The real bus, keeping every event it carried: each claim publishes the job's ``running`` state once."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.events: list[tuple[str, dict]] = []
+
+    def publish(self, job_id: str, event: dict) -> None:
+        self.events.append((job_id, event))
+        super().publish(job_id, event)
+
+    def claims(self) -> list[str]:
+        return [job_id for job_id, event in self.events if event["type"] == "state" and event["state"] == "running"]
+
+
+class Instance:
+    """One service instance as ``create_app`` builds it: its store on the shared database, an instrument, a queue."""
+
+    def __init__(self, root: Path, url: str, name: str, lanes: tuple[str, ...]) -> None:
+        self.store = Store(root / name, url, head="h1", instance=name)
+        self.instrument = Instrument.from_config(load_config(write_config(root / f"{name}.toml", "step", 30.0)))
+        self.bus = RecordingBus()
+        # One data directory for both: within one machine the raw data is shared; across machines it is the raw
+        # store's part (issue 15), not the job store's.
+        self.queue = JobQueue(self.store, DataDir(root / "data"), self.instrument, self.bus, lanes=lanes,
+                              lease_s=LEASE_S)
+
+    def start(self) -> "Instance":
+        self.instrument.open()
+        self.queue.start()
+        return self
+
+    def stop(self) -> None:
+        self.queue.stop()
+        self.instrument.close()
+        self.store.close()
+
+
+@pytest.fixture()
+def shared(postgres, tmp_path):  # noqa: F811 (the fixture imported above)
+    url = postgres.database()
+    instances: list[Instance] = []
+
+    def make(name: str, lanes: tuple[str, ...]) -> Instance:
+        instances.append(Instance(tmp_path, url, name, lanes))
+        return instances[-1]
+    yield make, url
+    for instance in instances:
+        instance.stop()
+    postgres.drop(url)
+
+
+def _upload(store: Store, data: DataDir) -> str:
+    stack = tifffile.imread(SAMPLE)
+    record = UploadRecord(id="u_0123456789ab", filename=SAMPLE.name, format="tiff", size_bytes=SAMPLE.stat().st_size,
+                          sha256="", shape=list(stack.shape), dtype=str(stack.dtype), created_at=time.time())
+    data.upload(record.id).mkdir(parents=True)
+    shutil.copy(SAMPLE, data.upload_stack(record.id, "tiff"))
+    store.add_upload(record)
+    return record.id
+
+
+def test_two_instances_share_one_queue(shared, tmp_path):
+    make, url = shared
+    head = make("head-1", ("hardware", "offline")).start()
+    farm = make("farm-1", ("offline",)).start()
+    upload = _upload(head.store, DataDir(tmp_path / "data"))
+    process = {"kind": "process", "upload": upload, "z_um": SAMPLE_Z_UM, "px_um": 0.69, "outputs": ["sff"]}
+    sweep = {"kind": "zsweep", "z_um": [0, 10, 20, 30], "outputs": ["sff"]}
+
+    def submit(n: int) -> tuple[str, bool]:
+        # Through either instance: 20 processing jobs whose idempotency key is sent to both instances at once (one
+        # job each), 20 more without a key, and 10 Z-sweeps for head h1.
+        store = (head, farm)[n % 2].store
+        if n < 40:
+            job, created = store.create_job("process", process, lane="offline", idempotency=("k", f"r{n // 2}", "h"))
+        elif n < 60:
+            job, created = store.create_job("process", process, lane="offline")
+        else:
+            job, created = store.create_job("zsweep", sweep, lane="hardware")
+        for instance in (head, farm):
+            instance.queue.wake()
+        return job.id, created
+
+    with ThreadPoolExecutor(8) as pool:
+        submitted = list(pool.map(submit, range(70)))
+    ids = {job_id for job_id, _ in submitted}
+    assert len(ids) == 50 and sum(created for _, created in submitted) == 50
+    wait_for(lambda: all(head.store.job(i).state not in ("queued", "running") for i in ids), 240,
+             "the 50 jobs to finish")
+    jobs = [head.store.job(i) for i in ids]
+    assert {j.state for j in jobs} == {"succeeded"}, [(j.id, j.state, j.error) for j in jobs if j.error]
+    claims = head.bus.claims() + farm.bus.claims()
+    assert sorted(claims) == sorted(ids)  # each claimed once, by one instance
+    sweeps = [j for j in jobs if j.kind == "zsweep"]
+    assert len(sweeps) == 10 and {j.owner for j in sweeps} == {"head-1"} and {j.head for j in sweeps} == {"h1"}
+    # Both instances took processing jobs (the farm the bulk of them while the head was sweeping).
+    assert {j.owner for j in jobs if j.kind == "process"} == {"head-1", "farm-1"}
+
+
+def test_a_crashed_instances_job_is_interrupted_by_another(shared):
+    make, url = shared
+    farm = make("farm-1", ("offline",)).start()
+    # The crashed instance ran a hardware job of its own head, which the processing-only farm never takes itself.
+    crashed = Store(farm.store.data_dir, url, head="h9", instance="crashed-1")
+    job, _ = crashed.create_job("zsweep", {"kind": "zsweep", "z_um": [0, 10, 20]}, lane="hardware")
+    assert crashed.claim_next(lane="hardware", head="h9", lease_s=LEASE_S).owner == "crashed-1"
+    crashed.close()  # and never renews the lease
+    # Noticed at the first heartbeat (every LEASE_S / 4) after the lease ran out; 10 leases for a loaded machine.
+    wait_for(lambda: farm.store.job(job.id).state == "interrupted", 10 * LEASE_S, "the farm to notice the crash")
+    record = farm.store.job(job.id)
+    assert record.error == ("the service instance crashed-1 running the job stopped renewing its lease; raw data "
+                            "gathered so far is kept")
+    assert (job.id, "interrupted") in [(i, e["state"]) for i, e in farm.bus.events]
+
+
+def test_one_instance_per_head_and_cancel_through_another(shared):
+    make, url = shared
+    head = make("head-1", ("hardware", "offline")).start()
+    with pytest.raises(HeadInUse, match="jobstore.head: head 'h1' is run by instance 'head-1'"):
+        make("head-2", ("hardware", "offline")).queue.start()
+    farm = make("farm-1", ("offline",)).start()
+    long = {"kind": "zsweep", "z_um": {"start": 0, "stop": 400, "step": 1}, "outputs": ["sff"]}
+    job, _ = farm.store.create_job("zsweep", long, lane="hardware")
+    head.queue.wake()
+    wait_for(lambda: head.store.job(job.id).done >= 2, 30, "the sweep to acquire")
+    assert farm.queue.cancel(job.id).state == "running"  # asked; the head's heartbeat passes it on
+    wait_for(lambda: head.store.job(job.id).state == "cancelled", 10, "the head to cancel the sweep")
+    assert head.store.job(job.id).owner == "head-1"
