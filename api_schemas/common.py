@@ -2,7 +2,27 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+import re
+from typing import Annotated
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+# C0 (with TAB, LF, CR), DEL, C1, and the bidirectional marks, embeddings, overrides and isolates (Unicode TR 9):
+# in a label they garble logs and terminals or make a name read differently from what it is (U+202E).
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]")
+
+
+def no_control_characters(value: str) -> str:
+    """``value`` if it holds no control character (see :data:`SafeText`); ``ValueError`` naming the first."""
+    found = _CONTROL.search(value)
+    if found:
+        raise ValueError(f"control character U+{ord(found[0]):04X} at position {found.start()} is not allowed "
+                         "(C0, DEL, C1 and bidirectional controls are refused)")
+    return value
+
+
+SafeText = Annotated[str, AfterValidator(no_control_characters)]
+"""A one-line text from a client (a label, a reason, a serial number): no control characters."""
 
 
 class Model(BaseModel):

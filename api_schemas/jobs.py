@@ -14,7 +14,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import AfterValidator, Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
-from api_schemas.common import Model
+from api_schemas.common import Model, SafeText
 from api_schemas.evaluation import Characteristic, Verdict
 from processing.eff import edge_from_focus
 from processing.sff import DEFAULT_MAX_UNCERTAINTY_STEPS, DEFAULTS as SFF_DEFAULTS
@@ -353,11 +353,11 @@ ContextValue = Annotated[str, Field(max_length=200)] | int | float | bool
 class ProgramRunFields(Model):
     """What a run of a measurement program adds to the program: the part, and where the data come from."""
 
-    part_id: str | None = Field(None, min_length=1, max_length=100,
-                                description="Part (article, drawing) number of the measured part.",
-                                examples=["bp-7702"])
-    serial: str = Field(min_length=1, max_length=100, description="Serial number of the measured part.",
-                        examples=["4711"])
+    part_id: SafeText | None = Field(None, min_length=1, max_length=100,
+                                     description="Part (article, drawing) number of the measured part.",
+                                     examples=["bp-7702"])
+    serial: SafeText = Field(min_length=1, max_length=100, description="Serial number of the measured part.",
+                             examples=["4711"])
     context: dict[Annotated[str, Field(min_length=1, max_length=64)], ContextValue] = Field(
         default_factory=dict, max_length=32, description="Free-form facts kept with the result (order, operator, "
                                                          "machine...).", examples=[{"order": "A-1020",

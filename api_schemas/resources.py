@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from api_schemas.common import Model
+from api_schemas.common import Model, SafeText
 
 Role = Literal["viewer", "operator", "admin"]
 
@@ -55,7 +55,8 @@ class LightSet(Model):
 
 
 class EmergencyStop(Model):
-    reason: str = Field("emergency stop from the API", max_length=200, description="Recorded in the failed job.")
+    reason: SafeText = Field("emergency stop from the API", max_length=200,
+                             description="Recorded in the failed job.")
 
 
 class DeviceHealth(Model):
@@ -88,7 +89,7 @@ class InstrumentStatus(Model):
 
 class KeyCreate(Model):
     role: Role
-    label: str = Field("", max_length=100, description="Who or what uses the key.")
+    label: SafeText = Field("", max_length=100, description="Who or what uses the key.")
 
 
 class ApiKey(Model):

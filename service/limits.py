@@ -8,7 +8,10 @@ its 401. :class:`RequestGate` sits in front of the application and, for every AP
 1. answers 429 with ``Retry-After`` to a client that failed authentication too often (:class:`FailureThrottle`),
 2. authenticates the key from the headers (401 otherwise, counted as a failure) and hands the record to the
    endpoint in ``request.state.api_key`` (:func:`service.deps.caller`), roles being checked there,
-3. caps the body: uploads must declare their ``Content-Length`` (411) within the upload limit (413); every other
+3. answers what routing would get wrong or echo: a path segment longer than any id (404, without repeating it), a
+   path no route has (404), ``OPTIONS`` (204 with the path's ``Allow``) and a method the path does not have (405
+   with the right ``Allow``: Starlette's names only the first route that matches the path),
+4. caps the body: uploads must declare their ``Content-Length`` (411) within the upload limit (413); every other
    request may send at most the JSON limit, declared (413 at once) or chunked (413 once the count passes it).
 """
 
@@ -23,6 +26,7 @@ from collections import OrderedDict, deque
 import anyio
 import anyio.to_thread
 from starlette.exceptions import HTTPException
+from starlette.routing import Match, Mount
 
 from drivers.camera.base import Camera
 from drivers.camera.simulated import EXPOSURE_RANGE_US, GAIN_RANGE_DB, SimulatedCamera
@@ -37,6 +41,9 @@ DEFAULT_MAX_AUTH_FAILURES = 20
 DEFAULT_AUTH_WINDOW_S = 60.0
 _AUTH_THREADS = 4
 _TRACKED_CLIENTS = 10_000  # bounds the throttle's memory when many addresses fail (the oldest are forgotten)
+MAX_ID_CHARS = 128
+"""Longest path segment: every id and name in a path is a plain file name of at most 128 characters
+(:func:`service.files.safe_name`)."""
 
 
 class FailureThrottle:
@@ -129,6 +136,8 @@ class RequestGate:
             await _refuse(send, 401, str(exc), [(b"www-authenticate", b"Bearer")])
             return
         scope.setdefault("state", {})["api_key"] = record
+        if await self._answered_before_routing(scope, send):
+            return
         declared = headers.get(b"content-length")
         if scope["method"] == "POST" and path.startswith(self.upload_prefix):
             if declared is None or not declared.isdigit():
@@ -144,6 +153,40 @@ class RequestGate:
             await _refuse(send, 413, _too_large(self.max_json_bytes), field="body")
             return
         await self.app(scope, _counting(receive, self.max_json_bytes), send)
+
+
+    async def _answered_before_routing(self, scope, send) -> bool:
+        longest = max(len(part) for part in scope["path"].split("/"))
+        if longest > MAX_ID_CHARS:
+            await _refuse(send, 404, f"path: a segment of {longest} characters is longer than any id or name "
+                                     f"({MAX_ID_CHARS} at most)", field="path")
+            return True
+        allowed = _allowed_methods(scope)
+        if not allowed:  # else the dashboard's mount at / would answer, and with its own Allow
+            await _refuse(send, 404, "Not Found")  # what the router says
+            return True
+        allow = [(b"allow", ", ".join(sorted(allowed | {"OPTIONS"})).encode())]
+        if scope["method"] == "OPTIONS":
+            await send({"type": "http.response.start", "status": 204, "headers": allow})
+            await send({"type": "http.response.body", "body": b""})
+            return True
+        if scope["method"] not in allowed:
+            await _refuse(send, 405, f"method: {scope['method']} is not allowed here; allowed: "
+                                     f"{allow[0][1].decode()}", allow, field="method")
+            return True
+        return False
+
+
+_METHODS = ("DELETE", "GET", "HEAD", "PATCH", "POST", "PUT")
+
+
+def _allowed_methods(scope) -> set[str]:
+    """The methods for which a route of the application (``scope["app"]``, set by Starlette) has this path, probed
+    through the routes' own ``matches`` (FastAPI nests included routers, so the routes' methods are not listed
+    flat); a mount (the dashboard, at ``/``) matches any method and counts for none."""
+    routes = [route for route in getattr(scope.get("app"), "routes", ()) if not isinstance(route, Mount)]
+    return {method for method in _METHODS
+            if any(route.matches({**scope, "method": method})[0] is Match.FULL for route in routes)}
 
 
 def _too_large(limit: int) -> str:

@@ -221,3 +221,46 @@ def test_the_data_directory_is_readable_by_the_service_user_only(server):
     assert {p.name for p in paths} >= {"omm3d.sqlite", "jobs", "uploads", ".lock"}
     loose = {str(p.relative_to(root)): oct(p.stat().st_mode & 0o777) for p in paths if p.stat().st_mode & 0o077}
     assert loose == {}
+
+
+@pytest.mark.parametrize(("text", "code"), [("a\x00b", "0000"), ("evil\u202etxt.exe", "202E"), ("\x1b[2J", "001B"),
+                                            ("x\x7f", "007F"), ("a\u2066b", "2066")])
+def test_control_characters_are_refused_in_labels_and_reasons(server, text, code):
+    position = next(i for i, c in enumerate(text) if c in "\x00\u202e\x1b\x7f\u2066")
+    message = (f"control character U+{code} at position {position} is not allowed (C0, DEL, C1 and bidirectional "
+               "controls are refused)")
+    with server.http() as http:
+        for path, body, field in (("/api/v1/keys", {"role": "viewer", "label": text}, "label"),
+                                  ("/api/v1/instrument/stop", {"reason": text}, "reason")):
+            answer = http.post(path, json=body)
+            assert answer.status_code == 422, answer.text
+            assert answer.json()["errors"] == [{"field": field, "message": message}]
+        assert not http.get("/api/v1/instrument").json()["emergency_stopped"]  # refused, not pressed
+
+
+def test_an_overlong_id_is_refused_without_being_echoed(server):
+    with server.http() as http:
+        for path in ("/api/v1/jobs/" + "j" * 5000, "/api/v1/uploads/" + "u" * 5000 + "/x",
+                     "/api/v1/jobs/x/results/" + "r" * 129):
+            answer = http.get(path)
+            assert answer.status_code == 404 and len(answer.content) < 300, (path[:40], answer.text[:300])
+            assert answer.json()["errors"][0]["field"] == "path"
+        assert http.get("/api/v1/jobs/" + "j" * 128).status_code == 404  # an id's length: an ordinary 404
+        assert "j" * 128 in http.get("/api/v1/jobs/" + "j" * 128).text
+
+
+def test_options_and_wrong_methods_get_the_paths_own_allow(server):
+    with server.http() as http:
+        for path, allowed in (("/api/v1/jobs", "GET, OPTIONS, POST"),
+                              ("/api/v1/keys/k1", "DELETE, OPTIONS"),
+                              ("/api/v1/instrument/stop", "OPTIONS, POST")):
+            options = http.options(path)
+            assert (options.status_code, options.headers["allow"], options.content) == (204, allowed, b"")
+            wrong = http.request("PATCH", path)
+            assert wrong.status_code == 405 and wrong.headers["allow"] == allowed
+            assert wrong.json()["errors"] == [{"field": "method", "message": f"PATCH is not allowed here; allowed: "
+                                                                             f"{allowed}"}]
+        for method in ("OPTIONS", "GET", "POST"):
+            nothing = http.request(method, "/api/v1/nothing-here")
+            assert (nothing.status_code, nothing.json()["detail"], "allow" in nothing.headers) == (404, "Not Found", False)
+        assert httpx.options(f"{server.url}/api/v1/jobs").status_code == 401  # the key first, as for every method
