@@ -35,8 +35,8 @@ def test_results_are_calibrated_listed_with_checksums_and_complete(stack, tmp_pa
 
     assert warnings == []
     assert sorted(r.name for r in records) == ["all_in_focus.png", "confidence.tiff", "depth.png", "depth.tiff",
-                                               "depth.x3p", "edges.ply", "points.ply", "report.json",
-                                               "uncertainty.tiff"]
+                                               "depth.x3p", "edges.ply", "points.ply", "rejection.tiff",
+                                               "report.json", "uncertainty.tiff"]
     # Nothing else in the results directory: no temporary file left behind.
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(r.name for r in records)
     for record in records:
