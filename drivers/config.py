@@ -176,6 +176,22 @@ class CalibrationConfig(_Section):
     z_offset_um: float = 0.0
 
 
+class ProcessingConfig(_Section):
+    """Where the processing step of the offline and frame jobs runs (:mod:`service.executor`)."""
+
+    address: str | None = Field(None, description="Dask scheduler, e.g. 'tls://scheduler:8786'; None processes "
+                                                  "in the service's own process.")
+    gpu: Literal["wait", "cpu"] = Field("wait", description="A GPU step when the cluster has no worker with "
+                                                            "resources GPU=1: wait for one, or run it on a CPU worker.")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ProcessingConfig":
+        if self.address is not None and not self.address.startswith(("tcp://", "tls://", "inproc://")):
+            raise ValueError(f"processing.address: {self.address!r} is not a Dask scheduler address "
+                             "(tcp://host:8786 or tls://host:8786)")
+        return self
+
+
 class InstrumentConfig(_Section):
     name: str = "omm3d simulated head"
     camera: CameraConfig = CameraConfig()
@@ -185,6 +201,7 @@ class InstrumentConfig(_Section):
     simulator: SimulatorConfig = SimulatorConfig()
     calibration: CalibrationConfig = CalibrationConfig()
     jobstore: JobStoreConfig = JobStoreConfig()
+    processing: ProcessingConfig = ProcessingConfig()
 
 
 class ConfigError(ValueError):

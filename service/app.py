@@ -11,7 +11,7 @@ from fastapi.responses import RedirectResponse
 from fastapi_offline import FastAPIOffline
 
 from drivers.instrument import Instrument
-from service import dashboard, errors, programs
+from service import dashboard, errors, executor, programs
 from service.deps import Service
 from service.events import EventBus
 from service.files import DataDir
@@ -66,6 +66,7 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
             yield
         finally:
             job_queue.stop()
+            executor.close_all()
             instrument.close()
             store.close()
 

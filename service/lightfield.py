@@ -20,6 +20,7 @@ from processing import export
 from processing.lightfield import LensletGrid, MlaGeometry, calibrate_grid, correct_frame, depth_from_light_field
 from processing.superres import register, super_resolve
 from service.calibrations import MlaCalibration
+from service.executor import Run
 from service.pipeline import ProgressCallback, depth_summary, sff_options, step_height, write_height_maps
 
 # Offsets spanning less than this (input px) sample the scene at one phase: fusing adds nothing over one frame.
@@ -79,17 +80,18 @@ def scaled_grid(grid: LensletGrid, scale: int) -> LensletGrid:
 
 
 def light_field_depth(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometry, spec: SnapshotSpec | BurstSpec,
-                      z_um: float, out: Path, warn: Callable[[str], None], progress: ProgressCallback | None = None,
-                      *, info: dict | None = None, height_calibration: CalibrationConfig | None = None
-                      ) -> tuple[dict, Files]:
+                      z_um: float, out: Path, warn: Callable[[str], None], run: Run,
+                      progress: ProgressCallback | None = None, *, info: dict | None = None,
+                      height_calibration: CalibrationConfig | None = None) -> tuple[dict, Files]:
     """Refocusing + depth of a flat-field-corrected frame; writes the height results into ``out``.
 
-    ``progress(fraction, eta_s)`` is called during AFVA training, as in :meth:`service.pipeline.Pipeline.finish`;
-    ``info`` (the job's run info) and ``height_calibration`` (the stage's height calibration) identify the
+    ``run`` is the job's :func:`service.executor.runner`, which runs the refocusing + depth (a GPU step: torch
+    refocuses on CUDA where there is one); ``progress(fraction, eta_s)`` is called during AFVA training, as in
+    :meth:`service.pipeline.Pipeline.finish`; ``info`` (the job's run info) and ``height_calibration`` (the stage's height calibration) identify the
     instrument in depth.x3p, as :func:`service.pipeline.write_height_maps` says.
     """
-    depth = depth_from_light_field(frame, grid, geometry, range_um=spec.range_um, n_planes=spec.n_planes, z_um=z_um,
-                                   cost=spec.cost, progress=progress, **sff_options(spec.processing))
+    depth = run(depth_from_light_field, frame, grid, geometry, range_um=spec.range_um, n_planes=spec.n_planes,
+                z_um=z_um, cost=spec.cost, gpu=True, progress=progress, **sff_options(spec.processing))
     origin = (float(depth.x_um[0]), float(depth.y_um[0]))
     files = write_height_maps(out, depth.height_um, depth.confidence, depth.all_in_focus, depth.px_um, origin,
                               info=info, calibration=height_calibration)
@@ -106,22 +108,25 @@ def light_field_depth(frame: np.ndarray, grid: LensletGrid, geometry: MlaGeometr
 
 
 def snapshot(frames: np.ndarray, calibration: MlaCalibration, spec: SnapshotSpec, z_um: float, out: Path,
-             warn: Callable[[str], None], progress: ProgressCallback | None = None, **identity) -> tuple[dict, Files]:
-    """Average, flat-field correct with the calibration's white image, refocus and compute depth."""
+             warn: Callable[[str], None], run: Run, progress: ProgressCallback | None = None,
+             **identity) -> tuple[dict, Files]:
+    """Average, flat-field correct with the calibration's white image, refocus and compute depth (through
+    ``run``, as :func:`light_field_depth`)."""
     raw = frames.astype(np.float32).mean(axis=0)
     if raw.shape != tuple(calibration.grid.image_shape):
         raise ValueError(f"the frame is {raw.shape[1]}x{raw.shape[0]} px but calibration {calibration.version} was "
                          f"made on {calibration.grid.image_shape[1]}x{calibration.grid.image_shape[0]} px (ROI "
                          "changed?): run a calibrate_mla job")
     summary, files = light_field_depth(correct_frame(raw, white=calibration.white), calibration.grid,
-                                       calibration.geometry, spec, z_um, out, warn, progress, **identity)
+                                       calibration.geometry, spec, z_um, out, warn, run, progress, **identity)
     return {"frames_averaged": int(len(frames)), **summary}, files
 
 
 def burst(frames: np.ndarray, timestamps_ns: list[int], spec: BurstSpec, calibration: MlaCalibration | None,
-          z_um: float, out: Path, warn: Callable[[str], None], progress: ProgressCallback | None = None,
+          z_um: float, out: Path, warn: Callable[[str], None], run: Run, progress: ProgressCallback | None = None,
           **identity) -> tuple[dict, Files]:
-    """Register and super-resolve the burst; with a calibration (autostereoscopic head) also refocus + depth.
+    """Register and super-resolve the burst; with a calibration (autostereoscopic head) also refocus + depth; the
+    super-resolution and the depth run through ``run`` (:func:`service.executor.runner`).
 
     ``identity``: ``info`` and ``height_calibration`` for depth.x3p, as :func:`light_field_depth` takes them.
 
@@ -139,8 +144,9 @@ def burst(frames: np.ndarray, timestamps_ns: list[int], spec: BurstSpec, calibra
     if spread < MIN_USEFUL_SPREAD_PX:
         warn(f"the frames moved by at most {spread:.3f} px against each other: they sample the part at one phase "
              f"and the fusion adds little over one frame (more vibration, or a longer interval_s)")
-    enhanced = super_resolve(frames, spec.scale, spec.method, max_shift_px=spec.max_shift_px,
-                             solve_scale=spec.solve_scale)
+    # The MAP and network methods solve in torch (a GPU step); bicubic is one OpenCV resize.
+    enhanced = run(super_resolve, frames, spec.scale, spec.method, max_shift_px=spec.max_shift_px,
+                   solve_scale=spec.solve_scale, gpu=spec.method != "bicubic")
     out.mkdir(parents=True, exist_ok=True)
     export.write_tiff(out / "enhanced.tiff", enhanced)
     export.write_png(out / "enhanced.png", enhanced)
@@ -159,7 +165,8 @@ def burst(frames: np.ndarray, timestamps_ns: list[int], spec: BurstSpec, calibra
     if calibration is not None:
         geometry = replace(calibration.geometry, pixel_um=calibration.geometry.pixel_um / spec.scale)
         summary["lightfield"], depth_files = light_field_depth(enhanced, scaled_grid(calibration.grid, spec.scale),
-                                                               geometry, spec, z_um, out, warn, progress, **identity)
+                                                               geometry, spec, z_um, out, warn, run, progress,
+                                                               **identity)
         files += depth_files
     return summary, files
 

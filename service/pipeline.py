@@ -23,7 +23,7 @@ from drivers.config import CalibrationConfig
 from drivers.errors import DeviceError
 from drivers.instrument import Instrument
 from processing import export
-from processing.eff import edge_from_focus
+from processing.eff import EdgeResult, edge_from_focus
 from processing.evaluation import features
 from processing.evaluation.regions import rectangle_mask
 from processing.sff import REJECTION_CODES, FocusAccumulator, FocusResult, rejection_counts
@@ -89,8 +89,68 @@ def run_info(job: JobRecord, px_um: float, instrument: Instrument) -> dict:
     }
 
 
+@dataclass(frozen=True)
+class FocusOutputs:
+    """A stack's processing before any file is written (picklable: a Dask worker returns it to the service).
+
+    ``timings_s``: ``first_to_last_slice``, ``processing_during_acquisition`` and ``finish`` (the last steps),
+    seconds; ``first_slice_at`` is the wall-clock time (epoch s) of the first slice, comparable across processes.
+    """
+
+    z_um: np.ndarray
+    dense: FocusResult | None
+    edges: EdgeResult | None
+    timings_s: dict[str, float]
+    first_slice_at: float
+
+
+class Focus:
+    """The computing part of a job's processing: slices in, :class:`FocusOutputs` out; writes nothing, so the
+    same object runs in the service or on a cluster's worker (:mod:`service.executor`).
+
+    ``calibration`` is applied to the stage positions (``z_scale * z + z_offset_um``), so every height result is
+    calibrated; ``None`` for heights given by the client (an uploaded stack). Raises ``ValueError`` for options
+    that processing refuses.
+    """
+
+    def __init__(self, outputs: list[str], options: ProcessingOptions,
+                 calibration: CalibrationConfig | None = None) -> None:
+        self.outputs = list(outputs)
+        self.options = options
+        self.calibration = calibration
+        self._accumulator = FocusAccumulator(edges="eff" in self.outputs, **sff_options(options))
+        self._processing_s = 0.0
+        self._first_slice_at: float | None = None
+        self._first_slice_wall = 0.0
+        self._last_slice_at = 0.0
+
+    def add(self, image: np.ndarray, z_um: float) -> None:
+        started = time.perf_counter()
+        if self._first_slice_at is None:
+            self._first_slice_at = started
+            self._first_slice_wall = time.time()
+        self._last_slice_at = started
+        if self.calibration is not None:
+            z_um = self.calibration.z_scale * z_um + self.calibration.z_offset_um
+        self._accumulator.add(image, z_um)
+        self._processing_s += time.perf_counter() - started
+
+    def result(self, progress: ProgressCallback | None = None) -> FocusOutputs:
+        """The dense result (with ``sff``) and the edges (with ``eff``); ``progress`` as in
+        :meth:`Pipeline.finish`."""
+        started = time.perf_counter()
+        dense = self._accumulator.result(progress) if "sff" in self.outputs else None
+        edges = edge_from_focus(self._accumulator, **_options(self.options, _EFF_OPTIONS)) \
+            if "eff" in self.outputs else None
+        first = self._first_slice_at or started
+        timings = {"first_to_last_slice": self._last_slice_at - first,
+                   "processing_during_acquisition": self._processing_s,
+                   "finish": time.perf_counter() - started}
+        return FocusOutputs(self._accumulator.z_um, dense, edges, timings, self._first_slice_wall or time.time())
+
+
 class Pipeline:
-    """Processing of one job.
+    """Processing of one job: :class:`Focus` fed one slice at a time, then the result files.
 
     Parameters
     ----------
@@ -111,28 +171,18 @@ class Pipeline:
 
     def __init__(self, outputs: list[str], options: ProcessingOptions, px_um: float, results_dir: Path,
                  info: dict, calibration: CalibrationConfig | None = None) -> None:
+        self.focus = Focus(outputs, options, calibration)
         self.calibration = calibration
         self.outputs = list(outputs)
         self.options = options
         self.px_um = px_um
         self.results_dir = results_dir
         self.info = info
-        self._accumulator = FocusAccumulator(edges="eff" in self.outputs, **sff_options(options))
         self.height_map: HeightMap | None = None
-        """The dense result once :meth:`finish` has run with the ``sff`` output."""
-        self._processing_s = 0.0
-        self._first_slice_at: float | None = None
-        self._last_slice_at = 0.0
+        """The dense result once :meth:`finish` or :meth:`write` has run with the ``sff`` output."""
 
     def add(self, image: np.ndarray, z_um: float) -> None:
-        started = time.perf_counter()
-        if self._first_slice_at is None:
-            self._first_slice_at = started
-        self._last_slice_at = started
-        if self.calibration is not None:
-            z_um = self.calibration.z_scale * z_um + self.calibration.z_offset_um
-        self._accumulator.add(image, z_um)
-        self._processing_s += time.perf_counter() - started
+        self.focus.add(image, z_um)
 
     def finish(self, job_id: str, warn: Callable[[str], None],
                progress: ProgressCallback | None = None) -> list[ResultRecord]:
@@ -141,13 +191,18 @@ class Pipeline:
         ``progress(fraction, eta_s)`` is called while AFVA trains (:meth:`processing.sff.FocusAccumulator.result`);
         an exception it raises (a cancellation) ends the processing before any result file is written.
         """
+        return self.write(self.focus.result(progress), job_id, warn)
+
+    def write(self, outputs: FocusOutputs, job_id: str, warn: Callable[[str], None]) -> list[ResultRecord]:
+        """Write the result files of ``outputs`` (this pipeline's :class:`Focus` result, computed here or on a
+        worker); returns them for the results listing."""
         started = time.perf_counter()
-        z = self._accumulator.z_um
+        z = outputs.z_um
         summary: dict = {"slices": int(z.size), "z_range_um": [float(z.min()), float(z.max())], "px_um": self.px_um,
                          "calibration": None if self.calibration is None else self.calibration.model_dump()}
         written: list[tuple[str, str]] = []
-        if "sff" in self.outputs:
-            dense = self._accumulator.result(progress)
+        dense = outputs.dense
+        if dense is not None:
             # In the calibrated heights' µm: the accumulator saw calibrated stage positions.
             self.height_map = HeightMap(dense.depth_um, self.px_um, dense.uncertainty_um)
             summary["sff"] = _dense_summary(dense)
@@ -158,16 +213,15 @@ class Pipeline:
                 summary["step_height"] = step_height(dense.depth_um, self.options, warn)
         elif self.options.step_height is not None:
             warn("step_height needs the sff output; it was not computed")
-        if "eff" in self.outputs:
-            summary["eff"], files = self._write_edges()
+        if outputs.edges is not None:
+            summary["eff"], files = self._write_edges(outputs.edges)
             written += files
-        finish_s = time.perf_counter() - started
-        first = self._first_slice_at or started
+        timings = outputs.timings_s
         summary["timings_s"] = {
-            "first_to_last_slice": round(self._last_slice_at - first, 4),
-            "processing_during_acquisition": round(self._processing_s, 4),
-            "finish": round(finish_s, 4),
-            "first_slice_to_results": round(time.perf_counter() - first, 4),
+            "first_to_last_slice": round(timings["first_to_last_slice"], 4),
+            "processing_during_acquisition": round(timings["processing_during_acquisition"], 4),
+            "finish": round(timings["finish"] + time.perf_counter() - started, 4),
+            "first_slice_to_results": round(time.time() - outputs.first_slice_at, 4),
         }
         report = {"job": job_id, **summary, "options": self.options.model_dump(mode="json"), "run": self.info}
         write_json(self.results_dir / "report.json", report)
@@ -182,8 +236,7 @@ class Pipeline:
                                  info=self.info, calibration=self.calibration, uncertainty_um=dense.uncertainty_um,
                                  rejection=dense.rejection)
 
-    def _write_edges(self) -> tuple[dict, list[tuple[str, str]]]:
-        edges = edge_from_focus(self._accumulator, **_options(self.options, _EFF_OPTIONS))
+    def _write_edges(self, edges: EdgeResult) -> tuple[dict, list[tuple[str, str]]]:
         summary = {"edge_points": int(edges.z_um.size), "thresholds": [float(t) for t in edges.thresholds],
                    "median_uncertainty_um": _median(edges.uncertainty_um), "options": dict(edges.options)}
         if edges.z_um.size == 0:

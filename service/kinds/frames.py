@@ -1,7 +1,9 @@
 """``calibrate_mla``, ``snapshot`` and ``burst``: frames at one height, then the MLA calibration, light-field depth
 or super-resolution (:mod:`service.lightfield`).
 
-The processing runs on the hardware worker after the instrument is released; these jobs take few frames.
+The processing runs on the hardware worker after the instrument is released (these jobs take few frames); its
+heavy steps, light-field depth and super-resolution, go through :mod:`service.executor`, so a cluster can take them.
+The MLA calibration stays here: it stores the grid in this service's calibration store.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import tifffile
 
 from api_schemas.jobs import BurstSpec, CalibrateMlaSpec, SnapshotSpec
 from drivers.errors import DeviceError
-from service import lightfield
+from service import executor, lightfield
 from service.acquire import JobCancelled, RawWriter, acquire_frames
 from service.calibrations import NO_CALIBRATION, MlaCalibration, NoCalibration
 from service.errors import ApiError
@@ -84,6 +86,7 @@ def run(queue: "JobQueue", context: "JobContext", spec: FrameSpec) -> None:
     started = time.perf_counter()
     summary: dict = {"z_um": z_um, "frames": total}
     progress = context.processing_progress(total)
+    run = executor.runner(queue, context)
     identity = {"info": info, "height_calibration": config.calibration}  # for depth.x3p's instrument record
     depth: dict | None = None
     try:
@@ -96,12 +99,12 @@ def run(queue: "JobQueue", context: "JobContext", spec: FrameSpec) -> None:
             files = [("grid.json", f"Lenslet grid of calibration {record['version']} (now current).")]
         elif isinstance(spec, SnapshotSpec):
             summary["lightfield"], files = lightfield.snapshot(frames, calibration, spec, z_um, results,
-                                                               context.warn, progress, **identity)
+                                                               context.warn, run, progress, **identity)
             depth = summary["lightfield"]
         else:
             timestamps_ns = [record.frame["timestamp_ns"] for record in writer.slices]
             summary["burst"], files = lightfield.burst(frames, timestamps_ns, spec, calibration, z_um, results,
-                                                       context.warn, progress, **identity)
+                                                       context.warn, run, progress, **identity)
             depth = summary["burst"].get("lightfield")
     except JobCancelled as exc:
         context.finish("cancelled", f"{exc}; raw data is kept")

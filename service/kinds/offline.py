@@ -4,15 +4,18 @@ new options): processing only, on the offline worker."""
 from __future__ import annotations
 
 import json
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from api_schemas import MIN_SLICES, JobState, ProcessSpec, ReprocessSpec, z_positions
+from api_schemas import MIN_SLICES, JobState, ProcessingOptions, ProcessSpec, ReprocessSpec, z_positions
 from drivers.config import CalibrationConfig
-from service.acquire import SLICES_FILE, read_raw, read_slices
+from service import executor
+from service.acquire import SLICES_FILE, JobCancelled, read_raw, read_slices
 from service.errors import ApiError
-from service.kinds.common import ACQUISITION_SHARE, JobKind, check_regions, finish_pipeline, pipeline_for, prepare
+from service.kinds.common import ACQUISITION_SHARE, JobKind, check_regions, pipeline_for, prepare
+from service.pipeline import Focus, FocusOutputs
 from service.stacks import HEIGHT_MAP_FORMATS, load_stack
 
 if TYPE_CHECKING:
@@ -48,6 +51,34 @@ def check_reprocess(svc: "Service", spec: ReprocessSpec) -> None:
                        field="job")
 
 
+def process_stack(stack_path: str, fmt: str | None, z_um: list[float] | None, outputs: list[str],
+                  options: ProcessingOptions, calibration: CalibrationConfig | None, *,
+                  progress: Callable[..., None]) -> FocusOutputs:
+    """The processing step of ``process`` and ``reprocess``, where :mod:`service.executor` runs it: reads the
+    stack (an upload of format ``fmt`` at the heights ``z_um``, or with ``fmt`` ``None`` a Z-sweep's ``raw/``
+    directory at the positions read back) and processes it. It takes the stack by path, not by value, so a
+    worker of a cluster reads it from the data directory it shares with the service, and a worker that dies is
+    replaced without the service sending ~30 MB again.
+
+    ``progress(phase, done, total, fraction, eta_s)`` is :meth:`service.queue.JobContext.progress`; raises
+    :class:`service.acquire.JobCancelled` naming the slice when the job is to stop.
+    """
+    if fmt is None:
+        stack, heights = read_raw(Path(stack_path))
+    else:
+        stack, heights = load_stack(Path(stack_path), fmt), np.asarray(z_um, dtype=np.float64)
+    focus = Focus(outputs, options, calibration)
+    total = len(heights)
+    for index in range(total):
+        focus.add(stack[index], float(heights[index]))
+        try:
+            progress("processing", index + 1, total, ACQUISITION_SHARE * (index + 1) / total)
+        except JobCancelled:
+            raise JobCancelled(f"cancelled after {index + 1} of {total} slices") from None
+    return focus.result(lambda fraction, eta_s: progress(
+        "processing", total, total, ACQUISITION_SHARE + (1 - ACQUISITION_SHARE) * fraction, eta_s))
+
+
 def run(queue: "JobQueue", context: "JobContext", spec: ProcessSpec | ReprocessSpec) -> None:
     # A reprocess uses the calibration the raw data was taken with, so it reproduces; the heights of an uploaded
     # stack are the client's own.
@@ -55,30 +86,31 @@ def run(queue: "JobQueue", context: "JobContext", spec: ProcessSpec | ReprocessS
         source = json.loads((queue.data.job(spec.job) / "job.json").read_text(encoding="utf-8"))
         px_um = float(source["px_um"])
         calibration = CalibrationConfig.model_validate(source["instrument"]["config"]["calibration"])
+        stack: tuple = (str(queue.data.raw(spec.job)), None, None)
+        context.job.total = len(read_slices(queue.data.raw(spec.job)))
     else:
         px_um, calibration = spec.px_um or queue.instrument.config.optics.px_um, None
+        fmt = queue.store.upload(spec.upload).format
+        stack = (str(queue.data.upload_stack(spec.upload, fmt)), fmt, z_positions(spec.z_um))
+        context.job.total = len(stack[2])
     job_dir, info = prepare(queue, context, px_um)
+    # The pipeline checks the options here and writes the files; the processing step runs where the executor runs it.
     pipeline = pipeline_for(context, spec, px_um, job_dir, info, calibration)
     if pipeline is None:
         return
-    if isinstance(spec, ProcessSpec):
-        fmt = queue.store.upload(spec.upload).format
-        stack = load_stack(queue.data.upload_stack(spec.upload, fmt), fmt)
-        z_um = np.asarray(z_positions(spec.z_um), dtype=np.float64)
-    else:
-        stack, z_um = read_raw(queue.data.raw(spec.job))
-    total = len(z_um)
-    context.job.total = total
+    # AFVA trains a network: a GPU step; box aggregation is not.
+    gpu = spec.processing.aggregation == "afva" and "sff" in spec.outputs
     try:
-        for index in range(total):
-            if context.cancelled():
-                context.finish("cancelled", f"cancelled after {index} of {total} slices")
-                return
-            pipeline.add(stack[index], float(z_um[index]))
-            context.progress("processing", index + 1, total, ACQUISITION_SHARE * (index + 1) / total)
-        finish_pipeline(context, pipeline)
+        outputs = executor.runner(queue, context)(process_stack, *stack, spec.outputs, spec.processing, calibration,
+                                                  gpu=gpu, progress=context.progress)
+        results = pipeline.write(outputs, context.id, context.warn)
+    except JobCancelled as exc:
+        context.finish("cancelled", f"{exc}; raw data is kept")
+        return
     except ValueError as exc:
         context.finish("failed", f"processing failed: {exc}")
+        return
+    context.succeed(results, pipeline.height_map)
 
 
 PROCESS = JobKind("process", check_process, run, lane="offline")

@@ -1,0 +1,232 @@
+"""Processing on a real Dask cluster (issue 15): ``dask scheduler`` and two ``dask worker`` processes (with their
+nannies) on loopback, and ``omm3d serve`` instances whose ``[processing] address`` names that scheduler.
+
+Through the service: a reprocess on the cluster writes results bit-identical to the in-process processing of the
+same raw data (the Z-sweep's own, streamed in the service), and the progress logged by the worker reaches the job's
+SSE stream. Through :class:`service.executor.DaskExecutor` with a step of this module that takes its time (the
+service's own steps last well under a second on the small test head, and AFVA training, the long one, takes tens of
+seconds an epoch on this loaded machine): a cancel ends the step within a second and stops the worker's task at its
+next check; a worker killed mid-task is replaced and the task rerun, and once the scheduler's allowed failures are
+used up the step fails naming the cause; a GPU step on a cluster without GPU workers runs on a CPU worker
+(``gpu = "cpu"``) or waits, saying so, until a worker with ``--resources GPU=1`` joins (``gpu = "wait"``).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+
+from drivers.config import ProcessingConfig
+from service.acquire import JobCancelled
+from service.executor import TOPIC, DaskExecutor, ExecutorError
+from tests.test_api_support import REPO, ServerProcess, wait_for, write_config
+
+pytest.importorskip("distributed")
+from tests.dask_support import Cluster, Job, stop  # noqa: E402  (needs distributed)
+
+ALLOWED_FAILURES = 1
+"""The scheduler reruns a task whose worker died once; the second death fails it (KilledWorker)."""
+SWEEP = {"kind": "zsweep", "z_um": {"start": -10, "stop": 40, "step": 2}, "outputs": ["sff", "eff"]}
+STEP_S = 0.05
+"""One step of :func:`slow_steps`: the cancel is seen at the next step (CANCEL_CHECK_S later at most)."""
+
+
+def _env() -> dict[str, str]:
+    # The workers import this module's steps by name, as pytest imports it (tests/ on the path).
+    return {"DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": str(ALLOWED_FAILURES),
+            "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REPO)])}
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    cluster = Cluster(tmp_path_factory.mktemp("dask"), _env())
+    try:
+        cluster.worker("cpu-0")
+        cluster.worker("cpu-1")
+        cluster.client.wait_for_workers(2, timeout=120)
+        yield cluster
+    finally:
+        cluster.stop()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, cluster):
+    config = write_config(tmp_path_factory.mktemp("head") / "head.toml")
+    with config.open("a", encoding="utf-8") as handle:
+        handle.write(f'[processing]\naddress = "{cluster.address}"\n')
+    proc = ServerProcess(tmp_path_factory.mktemp("data"), config).start()
+    yield proc
+    proc.stop()
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    from service.client import Client
+
+    with Client(server.url, server.key, timeout_s=120) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def sweep(client):
+    """A Z-sweep processed in the service as it was acquired (in-process, streamed)."""
+    job = client.wait(client.submit(SWEEP).id)
+    assert job.state == "succeeded", job.error
+    return job
+
+
+def _results(server: ServerProcess, job_id: str) -> Path:
+    return server.data_dir / "jobs" / job_id / "results"
+
+
+def test_reprocess_on_the_cluster_is_bit_identical_to_in_process(server, client, sweep, cluster):
+    events = []
+    done = client.wait(client.submit({"kind": "reprocess", "job": sweep.id, "outputs": ["sff", "eff"]}).id,
+                       on_event=events.append)
+    assert done.state == "succeeded", done.error
+    # It ran on the cluster: its worker logged the progress of every slice, and that progress reached the SSE.
+    logged = [msg for _, msg in cluster.client.get_events(TOPIC) if done.id in msg["key"]]
+    assert logged and {m["worker"] for m in logged} <= set(cluster.workers())
+    assert [m["values"][1] for m in logged] == list(range(1, 27))  # the sweep's 26 slices
+    streamed = [e.progress.done for e in events if e.type == "progress" and e.progress.phase == "processing"]
+    assert streamed and set(streamed) <= set(range(1, 27)) and streamed == sorted(streamed)
+    here, there = _results(server, sweep.id), _results(server, done.id)
+    for name in ("depth.tiff", "confidence.tiff", "uncertainty.tiff"):
+        np.testing.assert_array_equal(tifffile.imread(there / name), tifffile.imread(here / name), err_msg=name)
+    for name in ("all_in_focus.png", "points.ply", "edges.ply"):
+        assert (there / name).read_bytes() == (here / name).read_bytes(), name
+
+
+def slow_steps(count: int, stopped_file: str | None = None, *, progress) -> str:
+    """``count`` steps of :data:`STEP_S`, each reported; writes the step it stopped at to ``stopped_file``;
+    returns the name of the worker that finished."""
+    from distributed import get_worker
+
+    done = 0
+    try:
+        for done in range(1, count + 1):
+            time.sleep(STEP_S)
+            progress(done, count)
+    finally:
+        if stopped_file:
+            Path(stopped_file).write_text(str(done))
+    return get_worker().name
+
+
+class Running:
+    """:meth:`DaskExecutor.run` of :func:`slow_steps` in a thread, its progress and outcome recorded."""
+
+    def __init__(self, executor: DaskExecutor, job: Job, count: int, *, gpu: bool = False,
+                 stopped_file: Path | None = None) -> None:
+        self.progress: list[tuple] = []
+        self.outcome: object = None
+        self.ended = threading.Event()
+
+        def target() -> None:
+            try:
+                self.outcome = executor.run(job, slow_steps, (count, stopped_file and str(stopped_file)), {},
+                                            gpu=gpu, progress=lambda *values: self.progress.append(values))
+            except Exception as exc:  # the outcome under test
+                self.outcome = exc
+            self.ended.set()
+
+        threading.Thread(target=target, daemon=True).start()
+
+    def result(self, timeout_s: float):
+        assert self.ended.wait(timeout_s), f"the step did not end within {timeout_s} s"
+        return self.outcome
+
+
+@pytest.fixture()
+def executor(cluster):
+    executor = DaskExecutor(ProcessingConfig(address=cluster.address, gpu="cpu"))
+    yield executor
+    executor.close()
+    cluster.client.wait_for_workers(2, timeout=120)  # a killed worker's nanny starts a new process
+
+
+def _kill(cluster: Cluster, worker: str) -> None:
+    os.kill(cluster.client.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
+
+
+def test_cancel_ends_the_step_within_a_second_and_stops_the_workers_task(cluster, executor, tmp_path):
+    job, stopped = Job("j_cancel"), tmp_path / "stopped"
+    running = Running(executor, job, 2000, stopped_file=stopped)  # 100 s unless stopped
+    wait_for(lambda: len(running.progress) >= 5, 60, "progress from the worker")
+    asked = time.monotonic()
+    job.stop.set()
+    outcome = running.result(5)
+    assert isinstance(outcome, JobCancelled) and str(outcome) == "cancelled while processing"
+    # Within a second: the service looks every POLL_S, the task at its next step (STEP_S, CANCEL_CHECK_S).
+    assert time.monotonic() - asked < 1.0
+    # Cooperatively: the worker's task raised at its next step, it was not left running.
+    wait_for(stopped.exists, 1, "the worker's task to stop")
+    assert int(stopped.read_text()) < 2000 and not cluster.running("j_cancel")
+
+
+def test_a_killed_worker_is_replaced_and_the_step_rerun(cluster, executor):
+    job = Job("j_killed")
+    running = Running(executor, job, 60)  # 3 s
+    first = wait_for(lambda: running.progress and cluster.running(job.id), 60, "the step on a worker")[0]
+    _kill(cluster, first)
+    assert running.result(120) in {"cpu-0", "cpu-1"}  # the killed one's nanny restarts it under its name
+    assert first not in cluster.workers()
+    # Progress came from both: the killed worker's first steps, then the whole rerun on the other.
+    assert running.progress.count((1, 60)) == 2 and running.progress[-1] == (60, 60)
+
+
+def test_a_step_whose_workers_keep_dying_fails_naming_the_cause(cluster, executor):
+    job = Job("j_dying")
+    running = Running(executor, job, 600)  # 30 s
+    killed: list[str] = []
+    while not running.ended.is_set() and len(killed) <= ALLOWED_FAILURES:
+        workers = cluster.running(job.id)
+        if workers and workers[0] not in killed:
+            _kill(cluster, workers[0])
+            killed.append(workers[0])
+        time.sleep(0.05)
+    outcome = running.result(60)
+    assert isinstance(outcome, ExecutorError), outcome
+    assert str(outcome).startswith("the Dask workers running it died (the scheduler gave up after its allowed "
+                                   "failures: "), str(outcome)
+
+
+def test_a_gpu_step_runs_on_a_cpu_worker_when_so_configured(cluster, executor):
+    job = Job("j_gpu_cpu")
+    assert Running(executor, job, 2, gpu=True).result(60) in {"cpu-0", "cpu-1"}
+    assert job.warnings == [f"no worker of the Dask cluster at {cluster.address} offers a GPU (resources GPU=1): "
+                            'this GPU step runs on a CPU worker ([processing] gpu = "cpu")']
+
+
+def test_a_gpu_step_waits_for_a_gpu_worker_saying_so(cluster):
+    executor = DaskExecutor(ProcessingConfig(address=cluster.address, gpu="wait"))
+    gpu_worker = None
+    try:
+        job = Job("j_gpu_wait_1")
+        waiting = Running(executor, job, 2, gpu=True)
+        wait_for(lambda: job.warnings, 30, "the waiting step's warning")
+        assert job.warnings == [f"waiting for a worker with a GPU (resources GPU=1) at {cluster.address}: none is "
+                                "connected; the job stays in its processing phase until one joins or the job is "
+                                'cancelled ([processing] gpu = "wait")']
+        time.sleep(1.0)  # two CPU workers idle: still waiting
+        assert not waiting.ended.is_set() and waiting.progress == []
+        asked = time.monotonic()
+        job.stop.set()
+        assert isinstance(waiting.result(5), JobCancelled) and time.monotonic() - asked < 1.0
+
+        job = Job("j_gpu_wait_2")
+        waiting = Running(executor, job, 2, gpu=True)
+        wait_for(lambda: job.warnings, 30, "the waiting step's warning")
+        gpu_worker = cluster.worker("gpu-0", "--resources", "GPU=1")
+        assert waiting.result(120) == "gpu-0"
+    finally:
+        executor.close()
+        if gpu_worker is not None:
+            stop([gpu_worker])
