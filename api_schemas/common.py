@@ -70,6 +70,8 @@ def error_responses(*codes: int) -> dict[int | str, dict]:
              "device and command).",
         503: "The instrument is emergency-stopped or not available.",
         504: "A device did not answer within its timeout.",
+        507: "Not enough free space in the data directory for the job or upload (`detail` says how much is free "
+             "and needed).",
     }
     if 401 in codes:  # every route with a key is behind the host check, the failed-authentication throttle and
         codes = tuple(sorted({*codes, 400, 413, 429}))  # the body cap

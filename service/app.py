@@ -15,6 +15,7 @@ from service import dashboard, errors, executor, programs
 from service.deps import Service
 from service.events import EventBus
 from service.files import DataDir
+from service.diskspace import DEFAULT_MIN_FREE_BYTES
 from service.limits import DEFAULT_MAX_JSON_BYTES, FailureThrottle, RequestGate
 from service.queue import JobQueue, configured_lanes
 from service.stacks import DEFAULT_MAX_STACK_PIXELS
@@ -45,12 +46,14 @@ Acquisition and measurement service of an omm3d optical 3D measuring head.
 
 def create_app(instrument: Instrument, data_dir: str | Path, *,
                max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, max_json_bytes: int = DEFAULT_MAX_JSON_BYTES,
-               max_stack_pixels: int = DEFAULT_MAX_STACK_PIXELS, throttle: FailureThrottle | None = None) -> FastAPI:
+               max_stack_pixels: int = DEFAULT_MAX_STACK_PIXELS, throttle: FailureThrottle | None = None,
+               min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> FastAPI:
     """The application for ``instrument`` (opened on start-up, closed on shutdown) and ``data_dir``.
 
     ``max_upload_bytes`` caps an upload's request, ``max_json_bytes`` every other request's body,
     ``max_stack_pixels`` what an uploaded stack may decode to (:func:`service.stacks.inspect_stack`); ``throttle``
-    decides how many failed authentications a client may make (:class:`service.limits.FailureThrottle`)."""
+    decides how many failed authentications a client may make (:class:`service.limits.FailureThrottle`);
+    ``min_free_bytes`` is the free space a job or upload must leave in the data directory (507 otherwise)."""
     jobstore = instrument.config.jobstore
     store = Store.configured(data_dir, jobstore)
     data = DataDir(data_dir)
@@ -90,6 +93,7 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
     app.add_middleware(RequestGate, store=store, prefix=f"{API_PREFIX}/",
                        public=(f"{API_PREFIX}/health", f"{API_PREFIX}/openapi.json"),
                        upload_prefix=f"{API_PREFIX}/uploads", max_upload_bytes=max_upload_bytes,
-                       max_json_bytes=max_json_bytes, throttle=throttle or FailureThrottle())
+                       max_json_bytes=max_json_bytes, throttle=throttle or FailureThrottle(), data_root=data.root,
+                       min_free_bytes=min_free_bytes)
     dashboard.mount(app)
     return app

@@ -31,6 +31,7 @@ from api_schemas import Job, JobEvent, JobSpec
 from api_schemas.jobs import JOB_KINDS
 from service.client import ApiError, Client
 from service.connections import DEFAULT_HEADER_TIMEOUT_S, DEFAULT_KEEP_ALIVE_S, DEFAULT_MAX_HEADER_BYTES
+from service.diskspace import DEFAULT_MIN_FREE_BYTES
 from service.files import atomic_path, write_bytes
 
 
@@ -128,6 +129,9 @@ def _parser() -> argparse.ArgumentParser:
     limits.add_argument("--allowed-hosts", default=os.environ.get("OMM3D_ALLOWED_HOSTS"), metavar="H,H",
                         help="Host names the server answers to, comma-separated, '*' for any (default: localhost, "
                              "127.0.0.1, [::1] and --host; for 0.0.0.0 also this PC's name and addresses)")
+    serve.add_argument("--min-free-mb", type=float, default=DEFAULT_MIN_FREE_BYTES / (1 << 20), metavar="MB",
+                       help="free space (MiB) a job or upload must leave in the data directory, else 507 "
+                            "(default: %(default)g)")
     serve.set_defaults(run=_serve)
 
     keys = commands.add_parser("keys", help="API keys of a data directory (run on the instrument PC)")
@@ -343,7 +347,8 @@ def _serve(args: argparse.Namespace) -> int:
     serve(args.config, host=args.host, port=args.port, data_dir=args.data_dir,
           startup_key=not args.no_startup_key, max_connections=args.max_connections,
           header_timeout_s=args.header_timeout, keep_alive_s=args.keep_alive, max_header_bytes=args.max_header_bytes,
-          allowed_hosts=[h.strip() for h in args.allowed_hosts.split(",") if h.strip()] if args.allowed_hosts else None)
+          allowed_hosts=[h.strip() for h in args.allowed_hosts.split(",") if h.strip()] if args.allowed_hosts else None,
+          min_free_bytes=int(args.min_free_mb * (1 << 20)))
     return 0
 
 

@@ -12,7 +12,10 @@ its 401. :class:`RequestGate` sits in front of the application and, for every AP
    path no route has (404), ``OPTIONS`` (204 with the path's ``Allow``) and a method the path does not have (405
    with the right ``Allow``: Starlette's names only the first route that matches the path),
 4. caps the body: uploads must declare their ``Content-Length`` (411) within the upload limit (413); every other
-   request may send at most the JSON limit, declared (413 at once) or chunked (413 once the count passes it).
+   request may send at most the JSON limit, declared (413 at once) or chunked (413 once the count passes it),
+5. answers 507 to a ``POST`` that would write data (anything but the direct instrument commands, which must work on
+   a full disk) while the data directory has less than ``min_free_bytes`` free, plus an upload's declared size
+   (:func:`service.diskspace.check_free_space`).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from starlette.routing import Match, Mount
 from drivers.camera.base import Camera
 from drivers.camera.simulated import EXPOSURE_RANGE_US, GAIN_RANGE_DB, SimulatedCamera
 from service.auth import AuthError, authenticate
+from service.diskspace import DEFAULT_MIN_FREE_BYTES, NotEnoughSpace, check_free_space
 from service.errors import ApiError
 from service.store import Store
 
@@ -100,7 +104,8 @@ class RequestGate:
     """ASGI middleware: throttle, key and body cap for the paths under ``prefix`` (see the module docstring)."""
 
     def __init__(self, app, *, store: Store, prefix: str, public: tuple[str, ...], upload_prefix: str,
-                 max_upload_bytes: int, max_json_bytes: int, throttle: FailureThrottle) -> None:
+                 max_upload_bytes: int, max_json_bytes: int, throttle: FailureThrottle, data_root=None,
+                 min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> None:
         self.app = app
         self.store = store
         self.prefix = prefix
@@ -109,6 +114,8 @@ class RequestGate:
         self.max_upload_bytes = max_upload_bytes
         self.max_json_bytes = max_json_bytes
         self.throttle = throttle
+        self.data_root = data_root  # None: no free-space check
+        self.min_free_bytes = min_free_bytes
         self._auth_threads: anyio.CapacityLimiter | None = None  # made on the event loop, at the first request
 
     async def __call__(self, scope, receive, send) -> None:
@@ -139,6 +146,8 @@ class RequestGate:
         if await self._answered_before_routing(scope, send):
             return
         declared = headers.get(b"content-length")
+        if await self._short_of_space(scope, declared, send):
+            return
         if scope["method"] == "POST" and path.startswith(self.upload_prefix):
             if declared is None or not declared.isdigit():
                 await _refuse(send, 411, "file: uploads must declare their Content-Length", field="file")
@@ -154,6 +163,18 @@ class RequestGate:
             return
         await self.app(scope, _counting(receive, self.max_json_bytes), send)
 
+
+    async def _short_of_space(self, scope, declared: bytes | None, send) -> bool:
+        if self.data_root is None or scope["method"] != "POST" or scope["path"].startswith(f"{self.prefix}instrument/"):
+            return False
+        upload = scope["path"].startswith(self.upload_prefix) and declared is not None and declared.isdigit()
+        try:
+            check_free_space(self.data_root, min_free_bytes=self.min_free_bytes,
+                             incoming_bytes=int(declared) if upload else 0)
+        except NotEnoughSpace as exc:
+            await _refuse(send, 507, str(exc))
+            return True
+        return False
 
     async def _answered_before_routing(self, scope, send) -> bool:
         longest = max(len(part) for part in scope["path"].split("/"))

@@ -27,6 +27,7 @@ from drivers.config import JobStoreConfig
 from drivers.instrument import Instrument
 from service.acquire import JobCancelled
 from service.calibrations import MlaCalibrations
+from service.diskspace import disk_full_message, is_disk_full, release_reserve
 from service.events import EventBus
 from service.files import DataDir
 from service.kinds import KINDS, LANES
@@ -205,8 +206,13 @@ class JobQueue:
             try:
                 self._run(context)
             except Exception as exc:  # a bug must fail the job loudly, not kill the worker
-                log.error("job %s: %s", job.id, traceback.format_exc())
-                context.finish("failed", f"internal error: {type(exc).__name__}: {exc}")
+                if is_disk_full(exc):  # not a bug: say what the operator must do
+                    log.error("job %s: %s", job.id, disk_full_message(exc))
+                    release_reserve(self.data.root)  # room for the database to record it
+                    context.finish("failed", disk_full_message(exc))
+                else:
+                    log.error("job %s: %s", job.id, traceback.format_exc())
+                    context.finish("failed", f"internal error: {type(exc).__name__}: {exc}")
 
     def _heartbeat(self) -> None:
         interval = min(self.lease_s / 4, HEARTBEAT_MAX_S)

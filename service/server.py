@@ -13,6 +13,7 @@ from drivers.config import JobStoreConfig, load_config
 from drivers.instrument import Instrument
 from service.app import DEFAULT_MAX_UPLOAD_BYTES, create_app
 from service.auth import issue_key
+from service.diskspace import DEFAULT_MIN_FREE_BYTES, make_reserve
 from service.connections import (BACKLOG, DEFAULT_HEADER_TIMEOUT_S, DEFAULT_KEEP_ALIVE_S, DEFAULT_MAX_HEADER_BYTES,
                                  RateLimitedLog, default_max_connections, guarded_protocol)
 from service.files import lock_data_dir
@@ -25,7 +26,8 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
           startup_key: bool = True, max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
           log_level: str = "info", max_connections: int | None = None,
           header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S, keep_alive_s: float = DEFAULT_KEEP_ALIVE_S,
-          max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES, allowed_hosts: list[str] | None = None) -> None:
+          max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES, allowed_hosts: list[str] | None = None,
+          min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> None:
     """Serve until interrupted. Prints the URL and, with ``startup_key``, a fresh admin key.
 
     Raises :class:`service.files.DataDirInUse` (a ``ValueError``) if another server runs on ``data_dir``.
@@ -36,6 +38,7 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
     headers (400 beyond it). ``allowed_hosts`` are the ``Host`` names the server answers to (400 otherwise, against
     DNS rebinding); by default the loopback names and the bound host (for a wildcard address also this PC's name
     and addresses); ``["*"]`` turns the check off. Files are created owner-only (umask 077, data directory 0700).
+    A job or upload that would leave less than ``min_free_bytes`` free in the data directory is refused with 507.
 
     The startup key replaces the one printed at the previous start (that one is revoked), so restarts do not pile
     up admin keys; on an instrument PC whose log is kept, pass ``startup_key=False`` and create keys with
@@ -45,9 +48,11 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
     os.umask(0o077)
     lock_data_dir(data_dir)  # held until the process exits
     os.chmod(data_dir, 0o700)
+    make_reserve(data_dir)  # service.diskspace: room to record a job's failure on a full disk
     instrument = Instrument.from_config(load_config(config_path))
     key = _rotate_startup_key(data_dir, instrument.config.jobstore) if startup_key else None
-    app = create_app(instrument, data_dir, max_upload_bytes=max_upload_bytes)
+    app = create_app(instrument, data_dir, max_upload_bytes=max_upload_bytes,
+                     min_free_bytes=min_free_bytes)
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     print(f"omm3d: serving {instrument.config.name!r} at http://{host}:{port} (API docs at /docs), "
           f"data in {data_dir}", flush=True)
