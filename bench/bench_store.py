@@ -2,8 +2,10 @@
 replaced, both in this process, rounds interleaved so that a loaded machine slows both alike.
 
 The baseline is ``service/store.py`` as of :data:`BASELINE` (the last commit with the sqlite3 store), loaded from
-git. Each round opens a fresh database per store and runs every operation ``--jobs`` times; the table gives the
-median over rounds of each operation's mean time and the ratio new/old. With ``--postgres`` it also times the
+git. Each round opens a fresh database per store and runs every operation ``--jobs`` times, the two stores one
+after the other (in alternating order); the table gives the median over rounds of each operation's mean time,
+and the median and quartiles of the rounds' ratios new/old (paired, so that load that changes between rounds
+cancels). With ``--postgres`` it also times the
 store on a throw-away PostgreSQL server (tests/postgres_support.py) for reference (no baseline there).
 
 Run: ``.venv/bin/python bench/bench_store.py [--rounds 7] [--jobs 200] [--postgres] [--write]``; ``--write``
@@ -31,6 +33,7 @@ from service import store as new_store  # noqa: E402
 from benchdoc import write_section  # noqa: E402
 
 BASELINE = "2cb5b70"
+TOTAL = "all of the above, one job each"
 
 
 def baseline_module() -> types.ModuleType:
@@ -92,6 +95,9 @@ def one_round(make: Callable[[Path], object], ops, n: int) -> dict[str, float]:
             op(store, ids)
             times[name] = (time.perf_counter() - start) / n
         store.close()
+    # SQLite checkpoints its WAL into the database file at the commit that finds it past 1000 pages; which
+    # operation pays for that differs between the stores (their rows differ in width), the whole sequence does not.
+    times[TOTAL] = sum(times.values())
     return times
 
 
@@ -110,17 +116,19 @@ def main() -> None:
         for label in (("old", "new") if r % 2 == 0 else ("new", "old")):
             make, ops = stores[label]
             runs[label].append(one_round(make, ops, args.jobs))
-    names = [name for name, _ in stores["new"][1]]
+    names = [*(name for name, _ in stores["new"][1]), TOTAL]
     median = {label: {name: statistics.median(t[name] for t in runs[label]) for name in names} for label in runs}
     if args.postgres:
         median["postgresql"] = postgres_medians(args)
-    header = "| operation | sqlite3 store (µs) | SQLAlchemy store (µs) | ratio new/old |"
+    header = "| operation | sqlite3 store (µs) | SQLAlchemy store (µs) | ratio new/old, median (quartiles) |"
     if args.postgres:
         header += " PostgreSQL, same store (µs) |"
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for name in names:
+        ratios = [new[name] / old[name] for old, new in zip(runs["old"], runs["new"])]
+        q1, q2, q3 = statistics.quantiles(ratios, n=4)
         row = (f"| {name} | {median['old'][name] * 1e6:.0f} | {median['new'][name] * 1e6:.0f} | "
-               f"{median['new'][name] / median['old'][name]:.2f} |")
+               f"{q2:.2f} ({q1:.2f}-{q3:.2f}) |")
         if args.postgres:
             row += f" {median['postgresql'][name] * 1e6:.0f} |"
         lines.append(row)
@@ -132,7 +140,12 @@ def main() -> None:
 
 Per-operation time of the job store on SQLite, the SQLAlchemy Core store (one schema for SQLite and PostgreSQL)
 against the sqlite3 store it replaced ({BASELINE}), both in one process, {args.rounds} interleaved rounds of
-{args.jobs} jobs, median of the rounds' means; {platform.processor() or platform.machine()}, load {load}.
+{args.jobs} jobs, median of the rounds' means and of their paired ratios; {platform.processor() or
+platform.machine()}, load {load} (2 cores shared with other work: single rounds vary by 2x). SQLite copies its
+WAL into the database file (with an fsync) at the commit that finds the WAL past 1000 pages: the new schema's
+wider rows and extra indexes move that commit to another operation (set_progress instead of add_result here), so
+compare the last row; the index on finished_at (what other instances relay) costs finish its share. The cost is
+tens of microseconds per operation; a Z-sweep's slice takes tens of milliseconds and writes its progress once.
 `.venv/bin/python bench/bench_store.py --rounds {args.rounds} --jobs {args.jobs}{' --postgres' if args.postgres
                                                                                 else ''} --write`
 
@@ -152,7 +165,7 @@ def postgres_medians(args: argparse.Namespace) -> dict[str, float]:
             url = server.database()
             rounds.append(one_round(lambda tmp: new_store.Store(tmp, url), ops, args.jobs))
             server.drop(url)
-    return {name: statistics.median(t[name] for t in rounds) for name, _ in ops}
+    return {name: statistics.median(t[name] for t in rounds) for name in rounds[0]}
 
 if __name__ == "__main__":
     main()

@@ -38,7 +38,11 @@ from service.store import DEFAULT_LEASE_S, JobRecord, ResultRecord, Store
 log = logging.getLogger("omm3d.queue")
 SPEC = TypeAdapter(JobSpec)
 HEARTBEAT_MAX_S = 1.0
-"""The longest pause between heartbeats: also how late a cancel made through another instance arrives."""
+"""The longest pause between heartbeats: also how late a cancel made through another instance arrives, and how
+late another instance's job events reach this one's event streams."""
+RELAY_WINDOW_S = 10.0
+"""How far back the relay looks for jobs finished on other instances: their clocks may be that much behind."""
+
 
 
 class HeadInUse(RuntimeError):
@@ -129,6 +133,8 @@ class JobQueue:
         self._running_lock = threading.Lock()
         self._threads: list[threading.Thread] = []
         self._halt = threading.Event()
+        self._relayed: dict[str, tuple] = {}
+        self._relayed_at = time.time()
         self.interrupted_at_start: list[str] = []
 
     # -- lifecycle -------------------------------------------------------------------------------------------
@@ -234,6 +240,21 @@ class JobQueue:
         for job_id in self.store.interrupt_expired():
             log.warning("job %s: its instance stopped renewing its lease: now interrupted", job_id)
             self.publish(job_id, "state", self.store.job(job_id).error)
+        self._relay()
+
+    def _relay(self) -> None:
+        """Publish on this instance's bus what changed in the jobs other instances run, so that an event stream
+        opened here follows a job that runs there (each bus is one process's)."""
+        since, self._relayed_at = self._relayed_at - RELAY_WINDOW_S, time.time()
+        relayed = {}
+        for job in self.store.remote_jobs(since):
+            relayed[job.id] = seen = (job.state, job.phase, job.done, len(job.warnings))
+            before = self._relayed.get(job.id)
+            if before != seen:
+                self.bus.publish(job.id, {
+                    "type": "state" if before is None or before[0] != job.state else "progress", "job": job.id,
+                    "state": job.state, "message": job.error, "progress": job.progress})
+        self._relayed = relayed  # a job missing from the answer finished before the window: nobody waits for it
 
     def _forget(self, job_id: str) -> None:
         with self._running_lock:

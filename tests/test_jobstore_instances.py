@@ -5,6 +5,7 @@ instance that owns their head, and a crashed instance's running job is marked in
 from __future__ import annotations
 
 import shutil
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -14,12 +15,13 @@ import tifffile
 
 from drivers.config import load_config
 from drivers.instrument import Instrument
+from service.client import Client
 from service.events import EventBus
 from service.files import DataDir
 from service.queue import HeadInUse, JobQueue
 from service.store import Store, UploadRecord
 from tests.postgres_support import postgres  # noqa: F401 (the session's server, a fixture)
-from tests.test_api_support import wait_for, write_config
+from tests.test_api_support import ServerProcess, wait_for, write_config
 
 SAMPLE = Path(__file__).resolve().parents[1] / "docs" / "samples" / "step-30um.tiff"
 SAMPLE_Z_UM = [-10 + 5 * i for i in range(11)]  # docs/samples/make_samples.py's heights
@@ -27,18 +29,25 @@ LEASE_S = 1.0
 
 
 class RecordingBus(EventBus):
-    """The real bus, keeping every event it carried: each claim publishes the job's ``running`` state once."""
+    """The real bus, keeping every event it carried and the thread that published it: a worker publishes the
+    ``running`` state of each job it claims once; the heartbeat relays other instances' jobs."""
 
     def __init__(self) -> None:
         super().__init__()
         self.events: list[tuple[str, dict]] = []
+        self.threads: list[str] = []
 
     def publish(self, job_id: str, event: dict) -> None:
         self.events.append((job_id, event))
+        self.threads.append(threading.current_thread().name)
         super().publish(job_id, event)
 
     def claims(self) -> list[str]:
-        return [job_id for job_id, event in self.events if event["type"] == "state" and event["state"] == "running"]
+        return [job_id for (job_id, event), thread in zip(self.events, self.threads)
+                if event["type"] == "state" and event["state"] == "running" and thread != "omm3d-heartbeat"]
+
+    def states(self) -> set[tuple[str, str]]:
+        return {(job_id, event["state"]) for job_id, event in self.events if event["type"] == "state"}
 
 
 class Instance:
@@ -124,6 +133,9 @@ def test_two_instances_share_one_queue(shared, tmp_path):
     assert len(sweeps) == 10 and {j.owner for j in sweeps} == {"head-1"} and {j.head for j in sweeps} == {"h1"}
     # Both instances took processing jobs (the farm the bulk of them while the head was sweeping).
     assert {j.owner for j in jobs if j.kind == "process"} == {"head-1", "farm-1"}
+    # An event stream opened on the farm follows the head's sweeps: their final states reach the farm's bus.
+    wait_for(lambda: {(j.id, "succeeded") for j in sweeps} <= farm.bus.states(), 10 * LEASE_S,
+             "the farm to relay the head's sweeps")
 
 
 def test_a_crashed_instances_job_is_interrupted_by_another(shared):
@@ -155,3 +167,35 @@ def test_one_instance_per_head_and_cancel_through_another(shared):
     assert farm.queue.cancel(job.id).state == "running"  # asked; the head's heartbeat passes it on
     wait_for(lambda: head.store.job(job.id).state == "cancelled", 10, "the head to cancel the sweep")
     assert head.store.job(job.id).owner == "head-1"
+    wait_for(lambda: (job.id, "cancelled") in farm.bus.states(), 10 * LEASE_S, "the farm to relay the cancel")
+    progress = [e["progress"]["done"] for i, e in farm.bus.events if i == job.id and e["type"] == "progress"]
+    assert progress and progress == sorted(progress)  # the sweep's progress, relayed in order
+
+
+def test_two_servers_on_one_database_serve_each_others_jobs(postgres, tmp_path):  # noqa: F811
+    # Two real `omm3d serve` processes, as deployed: the head's and a processing-only one, each with its own data
+    # directory; a key printed by one is valid on the other, and a sweep submitted to the farm runs on the head and
+    # is followed to its end through the farm's event stream.
+    url = postgres.database()
+    jobstore = f'[jobstore]\nurl = "{url}"\nhead = "h1"\nlease_s = {LEASE_S}\n'
+    head_config = write_config(tmp_path / "head.toml", "step", 30.0)
+    head_config.write_text(head_config.read_text() + jobstore + 'instance = "head-1"\n')
+    farm_config = write_config(tmp_path / "farm.toml", "step", 30.0)
+    farm_config.write_text(farm_config.read_text() + jobstore + 'instance = "farm-1"\nhardware = false\n')
+    head = ServerProcess(tmp_path / "head-data", head_config).start()
+    try:
+        farm = ServerProcess(tmp_path / "farm-data", farm_config).start()
+        try:
+            with Client(farm.url, head.key) as through_farm:
+                job = through_farm.submit({"kind": "zsweep", "z_um": [0, 10, 20, 30], "outputs": ["sff"]})
+                assert through_farm.wait(job.id).state == "succeeded"  # the farm's stream relayed the head's end
+                assert "depth.tiff" in {r.name for r in through_farm.results(job.id).items}
+            assert not (tmp_path / "farm-data" / "jobs" / job.id).exists()  # it ran on the head
+            assert (tmp_path / "head-data" / "jobs" / job.id / "results" / "depth.tiff").exists()
+            with Client(head.url, farm.key) as through_head:  # each start rotated its own key only
+                assert through_head.job(job.id).state == "succeeded"
+        finally:
+            farm.stop()
+    finally:
+        head.stop()
+        postgres.drop(url)

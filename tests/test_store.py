@@ -4,6 +4,7 @@ semantics, leases and heads, results, uploads, keys, migrations; and atomic file
 from __future__ import annotations
 
 import os
+import re
 import sqlite3
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -11,6 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 import sqlalchemy as sa
 
+from drivers.config import ConfigError, load_config
 from service.auth import AuthError, authenticate, create_key, issue_key, list_keys, require_role, revoke_key
 from service.files import DataDir, atomic_path, safe_name
 from service.store import IdempotencyConflict, ResultRecord, Store, UploadRecord, schema, sqlite_url
@@ -65,6 +67,11 @@ def test_a_database_of_the_first_schema_is_migrated_and_keeps_its_jobs(tmp_path)
                                                          "eta_s": None}
     store.set_progress(old.id, "processing", 3, 3, 0.95, eta_s=12.5)
     assert store.job(old.id).eta_s == 12.5
+    # The data steps of versions 2 and 3: a Z-sweep ran on the hardware lane, of the one head there was.
+    assert (old.lane, old.head, old.owner) == ("hardware", schema.DEFAULT_HEAD, None)
+    indexes = {row[0] for row in sqlite3.connect(tmp_path / "omm3d.sqlite").execute(
+        "SELECT name FROM sqlite_master WHERE type = 'index' AND tbl_name = 'jobs'")}
+    assert {"jobs_state", "jobs_lane", "jobs_finished"} <= indexes
     store.close()
 
 
@@ -168,6 +175,20 @@ def test_a_cancel_request_reaches_the_running_instance_through_its_heartbeat(ope
     assert a.heartbeat() == ({job.id}, {job.id})
     queued, _ = a.create_job("zsweep", {})
     assert b.request_cancel(queued.id).state == "queued"  # only a running job is asked; a queued one is cancelled
+
+
+def test_remote_jobs_are_the_other_instances_running_and_just_finished_ones(open_store):
+    a, b = open_store(instance="a"), open_store(instance="b")
+    ids = [a.create_job("zsweep", {})[0].id for _ in range(4)]
+    for store in (a, b, b, b):
+        store.claim_next({"zsweep"})
+    a.finish(ids[0], "succeeded")
+    b.finish(ids[1], "failed", "stage: no answer")
+    since = time.time()
+    b.finish(ids[2], "succeeded")
+    assert {j.id for j in a.remote_jobs(since - 1)} == {ids[1], ids[2], ids[3]}
+    assert {j.id for j in a.remote_jobs(since)} == {ids[2], ids[3]}  # ids[1] finished before the window
+    assert b.remote_jobs(since) == []  # a's one job finished before it
 
 
 def test_one_instance_owns_a_head(open_store):
@@ -279,3 +300,25 @@ def test_result_names_cannot_escape_the_job_directory(tmp_path, name):
     with pytest.raises(ValueError, match="result: .* is not a plain file name"):
         DataDir(tmp_path).result("j_0123456789ab", name)
     assert safe_name("depth.tiff") == "depth.tiff"
+
+
+@pytest.mark.parametrize(("url", "message"), [
+    ("mysql://db/omm3d", "jobstore.url: 'mysql://db/omm3d' is neither sqlite:///FILE nor postgresql://..."),
+    ("postgresql://omm3d:secret@db/omm3d", "jobstore.url: no password in the URL"),
+])
+def test_jobstore_configuration_refuses_other_databases_and_passwords(tmp_path, url, message):
+    config = tmp_path / "head.toml"
+    config.write_text(f'[jobstore]\nurl = "{url}"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_config(config)
+
+
+def test_a_configured_store_is_the_configurations(tmp_path):
+    config = tmp_path / "head.toml"
+    config.write_text(f'[jobstore]\nurl = "sqlite:///{tmp_path}/queue.sqlite"\nhead = "cell-3"\ninstance = "pc-3"\n',
+                      encoding="utf-8")
+    store = Store.configured(tmp_path / "data", load_config(config).jobstore)
+    job, _ = store.create_job("zsweep", {}, lane="hardware")
+    assert (store.backend, store.head, store.instance, job.head) == ("sqlite", "cell-3", "pc-3", "cell-3")
+    store.close()
+    assert (tmp_path / "queue.sqlite").exists() and not (tmp_path / "data" / "omm3d.sqlite").exists()

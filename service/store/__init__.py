@@ -173,6 +173,9 @@ def _sqlite_pragmas(dbapi_connection: sqlite3.Connection, _record: object) -> No
         dbapi_connection.execute(f"PRAGMA {pragma}")
 
 
+_COMPILED: dict[tuple, queries.Compiled] = {}
+"""Every statement compiled so far, by dialect and server version, name and shape: once per process (compiling
+one takes milliseconds, which a store opened for one command would pay for every statement)."""
 MIGRATION_LOCK = 0x6F6D6D3364
 """The PostgreSQL advisory lock under which an instance migrates the shared database ("omm3d" in ASCII)."""
 
@@ -195,7 +198,7 @@ class Store:
         self.backend = self._engine.dialect.name
         """``sqlite`` or ``postgresql``."""
         self._dbapi = self._engine.dialect.dbapi
-        self._compiled: dict[tuple, queries.Compiled] = {}
+        self._dialect_key = (self._engine.dialect.name, self._engine.dialect.server_version_info)
         self._lock = threading.RLock()
         self._conn = self._engine.connect() if self.backend == "sqlite" else None
         self._sqlite = _Db(self, self._conn.connection.dbapi_connection) if self._conn is not None else None
@@ -258,10 +261,10 @@ class Store:
                 return work(db)
 
     def _statement(self, name: str, *shape: object) -> queries.Compiled:
-        key = (name, *shape)
-        compiled = self._compiled.get(key)
+        key = (self._dialect_key, name, *shape)
+        compiled = _COMPILED.get(key)
         if compiled is None:
-            compiled = self._compiled[key] = queries.Compiled(
+            compiled = _COMPILED[key] = queries.Compiled(
                 queries.STATEMENTS[name](self._engine.dialect, *shape), self._engine.dialect)
         return compiled
 
@@ -372,6 +375,10 @@ class Store:
         """Running jobs whose instance stopped renewing their lease (it crashed, or lost the database) become
         ``interrupted``, whichever instance notices. Returns their ids."""
         return [r["id"] for r in self._rows("interrupt_expired", now_s=time.time())]
+
+    def remote_jobs(self, finished_since: float) -> list[JobRecord]:
+        """The jobs other instances run now, or finished since ``finished_since`` (epoch seconds)."""
+        return [_job_of(r) for r in self._rows("remote_jobs", owner=self.instance, since=finished_since)]
 
     def heartbeat(self, lease_s: float = DEFAULT_LEASE_S) -> tuple[set[str], set[str]]:
         """Renew the leases of this instance's running jobs and heads for ``lease_s``.

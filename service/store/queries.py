@@ -123,6 +123,12 @@ def _interrupt_expired(dialect: sa.Dialect) -> sa.Executable:
             .values(state="interrupted", finished_at=_p("now_s"), error=error).returning(jobs.c.id))
 
 
+def _remote_jobs(dialect: sa.Dialect) -> sa.Executable:
+    others = jobs.c.owner != _p("owner")
+    return sa.union_all(sa.select(jobs).where(jobs.c.state == "running", others),
+                        sa.select(jobs).where(jobs.c.finished_at >= _p("since"), others))
+
+
 def _renew_jobs(dialect: sa.Dialect) -> sa.Executable:
     return (jobs.update().where(jobs.c.owner == _p("owner"), jobs.c.state == "running")
             .values(lease_until=db_now(dialect) + _p("lease_s")).returning(jobs.c.id, jobs.c.cancel_requested))
@@ -195,7 +201,7 @@ STATEMENTS: dict[str, Callable[..., sa.Executable]] = {
     "job": _job, "set_job": _set_job, "insert_job": _insert_job, "idempotency": _idempotency,
     "insert_idempotency": _insert(idempotency), "list_jobs": _list_jobs, "claim": _claim, "finish": _finish,
     "request_cancel": _request_cancel, "interrupt_own": _interrupt_own, "interrupt_expired": _interrupt_expired,
-    "renew_jobs": _renew_jobs, "renew_heads": _renew_heads, "head": _head, "take_head": _take_head,
+    "remote_jobs": _remote_jobs, "renew_jobs": _renew_jobs, "renew_heads": _renew_heads, "head": _head, "take_head": _take_head,
     "release_head": _release_head, "program": _program, "programs": _programs,
     "program_versions": _program_versions, "insert_program": _insert(programs), "add_result": _add_result,
     "results": _results, "insert_upload": _insert(uploads), "upload": _by_id(uploads),

@@ -17,9 +17,10 @@ from typing import Callable
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """1: the first releases (no ``schema_version``); 2: jobs got lanes, ETA, program and evaluation columns;
-3: jobs record their head, the instance running them and its lease, and a cancel request; heads are owned."""
+3: jobs record their head, the instance running them and its lease, and a cancel request; heads are owned;
+4: jobs are indexed by when they finished (what other instances relay to their event streams)."""
 
 DEFAULT_HEAD = "default"
 """The head id of a configuration that names none (``[jobstore] head``); legacy hardware jobs get it."""
@@ -56,6 +57,7 @@ jobs = sa.Table(
     sa.Column("cancel_requested", sa.Integer, nullable=False, server_default=sa.text("0")),
     sa.Index("jobs_state", "state", "seq"),
     sa.Index("jobs_lane", "state", "lane", "seq"),
+    sa.Index("jobs_finished", "finished_at"),
     sqlite_autoincrement=True,
 )
 
