@@ -192,11 +192,33 @@ class ProcessingConfig(_Section):
         return self
 
 
+class OpcUaConfig(_Section):
+    """The OPC UA server (OPC 40100-1 Machine Vision) beside the HTTP API (:mod:`service.opcua`, docs/opcua.md)."""
+
+    enabled: bool = Field(False, description="Serve OPC UA too; off: one process, one port (HTTP).")
+    host: str = Field("127.0.0.1", description="Address to listen on; 0.0.0.0 for every interface.")
+    port: int = Field(4840, ge=1, le=65535, description="TCP port (4840 is the IANA port of OPC UA).")
+    security_policies: list[Literal["Basic256Sha256_SignAndEncrypt", "Basic256Sha256_Sign", "None"]] = Field(
+        ["Basic256Sha256_SignAndEncrypt"], min_length=1,
+        description="Endpoints offered; 'None' (no signing, no encryption) only on a loopback host.")
+    allow_anonymous: bool = Field(False, description="Sessions without a user get the viewer role.")
+    http_url: str | None = Field(None, description="Base URL of the HTTP API in result file URLs; unset: the "
+                                                   "address `omm3d serve` listens on.")
+
+    @model_validator(mode="after")
+    def _check(self) -> "OpcUaConfig":
+        if "None" in self.security_policies and self.host not in ("127.0.0.1", "::1", "localhost"):
+            raise ValueError(f"opcua.security_policies: 'None' sends everything in clear text; it is allowed only "
+                             f"on a loopback host, not on {self.host!r}")
+        return self
+
+
 class InstrumentConfig(_Section):
     name: str = "omm3d simulated head"
     camera: CameraConfig = CameraConfig()
     stage: StageConfig = StageConfig()
     light: LightConfig = LightConfig()
+    opcua: OpcUaConfig = OpcUaConfig()
     optics: OpticsConfig = OpticsConfig()
     simulator: SimulatorConfig = SimulatorConfig()
     calibration: CalibrationConfig = CalibrationConfig()

@@ -12,6 +12,7 @@ from fastapi_offline import FastAPIOffline
 
 from drivers.instrument import Instrument
 from service import dashboard, errors, executor, programs
+from service import opcua
 from service.deps import Service
 from service.events import EventBus
 from service.files import DataDir
@@ -47,13 +48,15 @@ Acquisition and measurement service of an omm3d optical 3D measuring head.
 def create_app(instrument: Instrument, data_dir: str | Path, *,
                max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, max_json_bytes: int = DEFAULT_MAX_JSON_BYTES,
                max_stack_pixels: int = DEFAULT_MAX_STACK_PIXELS, throttle: FailureThrottle | None = None,
-               min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> FastAPI:
+               min_free_bytes: int = DEFAULT_MIN_FREE_BYTES,
+               http_url: str | None = None) -> FastAPI:
     """The application for ``instrument`` (opened on start-up, closed on shutdown) and ``data_dir``.
 
     ``max_upload_bytes`` caps an upload's request, ``max_json_bytes`` every other request's body,
     ``max_stack_pixels`` what an uploaded stack may decode to (:func:`service.stacks.inspect_stack`); ``throttle``
     decides how many failed authentications a client may make (:class:`service.limits.FailureThrottle`);
-    ``min_free_bytes`` is the free space a job or upload must leave in the data directory (507 otherwise)."""
+    ``min_free_bytes`` is the free space a job or upload must leave in the data directory (507 otherwise);
+    ``http_url`` is where the HTTP API is served, for the file URLs the OPC UA server hands out (docs/opcua.md)."""
     jobstore = instrument.config.jobstore
     store = Store.configured(data_dir, jobstore)
     data = DataDir(data_dir)
@@ -66,7 +69,8 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
         programs.load_files(store, data.root)
         job_queue.start()
         try:
-            yield
+            with opcua.serving(app.state.service, http_url):  # when the instrument's [opcua] enables it
+                yield
         finally:
             job_queue.stop()
             executor.close_all()

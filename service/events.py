@@ -6,6 +6,7 @@ import asyncio
 import itertools
 import threading
 from collections import defaultdict
+from typing import Callable
 
 
 class EventBus:
@@ -19,13 +20,28 @@ class EventBus:
         self._lock = threading.Lock()
         self._subscribers: dict[str, set[Subscription]] = defaultdict(set)
         self._ids = itertools.count(1)
+        self._listeners: list[Callable[[dict], None]] = []
 
     def publish(self, job_id: str, event: dict) -> None:
         with self._lock:
             event = {**event, "id": next(self._ids)}
             subscribers = list(self._subscribers.get(job_id, ()))
+            listeners = list(self._listeners)
         for subscription in subscribers:
             subscription._deliver(event)
+        for listener in listeners:
+            listener(event)
+
+    def listen(self, callback: Callable[[dict], None]) -> Callable[[], None]:
+        """Call ``callback`` with every job's events, in the publishing thread (so it must hand them on, not
+        block: the OPC UA server's does); returns the function that stops it."""
+        with self._lock:
+            self._listeners.append(callback)
+
+        def stop() -> None:
+            with self._lock:
+                self._listeners.remove(callback)
+        return stop
 
     def subscribe(self, job_id: str) -> "Subscription":
         """Call on the event loop; events published from then on are delivered in order."""

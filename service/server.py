@@ -51,7 +51,7 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
     make_reserve(data_dir)  # service.diskspace: room to record a job's failure on a full disk
     instrument = Instrument.from_config(load_config(config_path))
     key = _rotate_startup_key(data_dir, instrument.config.jobstore) if startup_key else None
-    app = create_app(instrument, data_dir, max_upload_bytes=max_upload_bytes,
+    app = create_app(instrument, data_dir, http_url=f"http://{host}:{port}", max_upload_bytes=max_upload_bytes,
                      min_free_bytes=min_free_bytes)
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     print(f"omm3d: serving {instrument.config.name!r} at http://{host}:{port} (API docs at /docs), "

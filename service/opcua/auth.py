@@ -1,0 +1,77 @@
+"""Who calls: OPC UA users are the service's API keys, with their roles.
+
+A session authenticates with a UserName token whose password is an API key (the user name is only logged); the
+key's role decides what its method calls may do, as over HTTP: ``viewer`` reads and browses, ``operator`` also
+starts, stops and aborts jobs, resets and halts the head, ``admin`` everything. Without a token (anonymous) a
+session is refused unless ``[opcua] allow_anonymous`` is set; then it is a viewer.
+
+asyncua calls a method's handler without its session, so the caller is handed over in a context variable:
+:class:`CallerRuleset` is asked for every request of a session just before the request is served, in the same
+task, and sets :data:`CALLER` there.
+"""
+
+from __future__ import annotations
+
+import logging
+from contextvars import ContextVar
+from dataclasses import dataclass
+
+from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
+
+from service.auth import ROLES, AuthError, authenticate
+from service.store import Store
+
+log = logging.getLogger("omm3d.opcua")
+
+
+@dataclass
+class KeyUser(User):
+    """An authenticated session: its API key's id (``None`` for an anonymous viewer) and role."""
+
+    key_id: str | None = None
+    omm3d_role: str = "viewer"
+
+
+CALLER: ContextVar[KeyUser | None] = ContextVar("omm3d_opcua_caller", default=None)
+"""The user of the request being served (set by :class:`CallerRuleset`)."""
+
+
+class ApiKeyUserManager:
+    """asyncua's user manager: the password is an API key of ``store``."""
+
+    def __init__(self, store: Store, *, allow_anonymous: bool) -> None:
+        self.store = store
+        self.allow_anonymous = allow_anonymous
+
+    def get_user(self, iserver: object, username: str | None = None, password: str | None = None,
+                 certificate: object = None) -> KeyUser | None:
+        # Every session is an asyncua "User": its Admin role would allow adding and deleting nodes.
+        if password is None:
+            return KeyUser(role=UserRole.User, name="anonymous") if self.allow_anonymous else None
+        try:
+            record = authenticate(self.store, password)
+        except AuthError as exc:
+            log.warning("OPC UA session refused for user %r: %s", username, exc)
+            return None
+        return KeyUser(role=UserRole.User, name=username or record.id, key_id=record.id, omm3d_role=record.role)
+
+
+class CallerRuleset(SimpleRoleRuleset):
+    """asyncua's role rules, and the hand-over of the caller to the method handlers."""
+
+    def check_validity(self, user: User, action_type: object, body: object) -> bool:
+        CALLER.set(user if isinstance(user, KeyUser) else None)
+        return super().check_validity(user, action_type, body)
+
+
+def caller_may(store: Store, role: str) -> bool:
+    """Whether the user of the request being served has ``role`` (or a higher one) now: a key revoked since the
+    session began has no role any more."""
+    user = CALLER.get()
+    if user is None:
+        return False
+    if user.key_id is not None:
+        record = store.key(user.key_id)
+        if record is None or record.revoked_at is not None:
+            return False
+    return ROLES.index(user.omm3d_role) >= ROLES.index(role)
