@@ -164,6 +164,8 @@ def test_one_instance_per_head_and_cancel_through_another(shared):
     job, _ = farm.store.create_job("zsweep", long, lane="hardware")
     head.queue.wake()
     wait_for(lambda: head.store.job(job.id).done >= 2, 30, "the sweep to acquire")
+    wait_for(lambda: any(i == job.id and e["type"] == "progress" for i, e in farm.bus.events), 10 * LEASE_S,
+             "the farm to relay the sweep's progress")
     assert farm.queue.cancel(job.id).state == "running"  # asked; the head's heartbeat passes it on
     wait_for(lambda: head.store.job(job.id).state == "cancelled", 10, "the head to cancel the sweep")
     assert head.store.job(job.id).owner == "head-1"
