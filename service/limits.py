@@ -8,9 +8,10 @@ its 401. :class:`RequestGate` sits in front of the application and, for every AP
 1. answers 429 with ``Retry-After`` to a client that failed authentication too often (:class:`FailureThrottle`),
 2. authenticates the key from the headers (401 otherwise, counted as a failure) and hands the record to the
    endpoint in ``request.state.api_key`` (:func:`service.deps.caller`), roles being checked there,
-3. answers what routing would get wrong or echo: a path segment longer than any id (404, without repeating it), a
-   path no route has (404), ``OPTIONS`` (204 with the path's ``Allow``) and a method the path does not have (405
-   with the right ``Allow``: Starlette's names only the first route that matches the path),
+3. answers what routing would get wrong or echo: a path segment longer than any id (404, without repeating it),
+   ``OPTIONS`` (204 with the path's ``Allow``), and, in place of the application's 405, a method the path does not
+   have (405 with the right ``Allow``: Starlette's names only the first route that matches the path) or a path no
+   route has (404),
 4. caps the body: uploads must declare their ``Content-Length`` (411) within the upload limit (413); every other
    request may send at most the JSON limit, declared (413 at once) or chunked (413 once the count passes it),
 5. answers 507 to a ``POST`` that would write data (anything but the direct instrument commands, which must work on
@@ -156,12 +157,12 @@ class RequestGate:
                 await _refuse(send, 413, f"file: the upload of {int(declared)} bytes exceeds the limit of "
                                          f"{self.max_upload_bytes} bytes", field="file")
                 return
-            await self.app(scope, receive, send)  # uvicorn refuses a body longer than it declared
+            await _routed(self.app, scope, receive, send)  # uvicorn refuses a body longer than it declared
             return
         if declared is not None and declared.isdigit() and int(declared) > self.max_json_bytes:
             await _refuse(send, 413, _too_large(self.max_json_bytes), field="body")
             return
-        await self.app(scope, _counting(receive, self.max_json_bytes), send)
+        await _routed(self.app, scope, _counting(receive, self.max_json_bytes), send)
 
 
     async def _short_of_space(self, scope, declared: bytes | None, send) -> bool:
@@ -182,20 +183,44 @@ class RequestGate:
             await _refuse(send, 404, f"path: a segment of {longest} characters is longer than any id or name "
                                      f"({MAX_ID_CHARS} at most)", field="path")
             return True
-        allowed = _allowed_methods(scope)
-        if not allowed:  # else the dashboard's mount at / would answer, and with its own Allow
-            await _refuse(send, 404, "Not Found")  # what the router says
-            return True
-        allow = [(b"allow", ", ".join(sorted(allowed | {"OPTIONS"})).encode())]
         if scope["method"] == "OPTIONS":
-            await send({"type": "http.response.start", "status": 204, "headers": allow})
-            await send({"type": "http.response.body", "body": b""})
-            return True
-        if scope["method"] not in allowed:
-            await _refuse(send, 405, f"method: {scope['method']} is not allowed here; allowed: "
-                                     f"{allow[0][1].decode()}", allow, field="method")
+            await _answer_method(scope, send)
             return True
         return False
+
+
+async def _answer_method(scope, send) -> None:
+    """OPTIONS: 204 with the path's ``Allow``; another method the path lacks: 405 with it; a path no route has:
+    the router's 404 (else the dashboard's mount at / would answer, with its own ``Allow``). Probing the routes
+    costs milliseconds, so it is done only for these answers."""
+    allowed = _allowed_methods(scope)
+    if not allowed:
+        await _refuse(send, 404, "Not Found")
+        return
+    allow = [(b"allow", ", ".join(sorted(allowed | {"OPTIONS"})).encode())]
+    if scope["method"] == "OPTIONS":
+        await send({"type": "http.response.start", "status": 204, "headers": allow})
+        await send({"type": "http.response.body", "body": b""})
+    else:
+        await _refuse(send, 405, f"method: {scope['method']} is not allowed here; allowed: {allow[0][1].decode()}",
+                      allow, field="method")
+
+
+async def _routed(app, scope, receive, send) -> None:
+    """``app`` answering the request, except that its 405 (Starlette's, whose ``Allow`` names only the first route
+    with the path, or the dashboard mount's) is replaced by :func:`_answer_method`'s."""
+    replaced = False
+
+    async def sending(message) -> None:
+        nonlocal replaced
+        if message["type"] == "http.response.start" and message["status"] == 405:
+            replaced = True
+        if not replaced:
+            await send(message)
+
+    await app(scope, receive, sending)
+    if replaced:
+        await _answer_method(scope, send)
 
 
 _METHODS = ("DELETE", "GET", "HEAD", "PATCH", "POST", "PUT")
