@@ -44,7 +44,6 @@ RELAY_WINDOW_S = 10.0
 """How far back the relay looks for jobs finished on other instances: their clocks may be that much behind."""
 
 
-
 class HeadInUse(RuntimeError):
     """Another live instance runs this head's hardware jobs."""
 

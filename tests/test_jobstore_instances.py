@@ -201,3 +201,25 @@ def test_two_servers_on_one_database_serve_each_others_jobs(postgres, tmp_path):
     finally:
         head.stop()
         postgres.drop(url)
+
+
+def test_an_instance_stops_a_job_another_has_marked_interrupted(shared):
+    # What an instance cut off from the database for longer than its lease finds when it is back: another instance
+    # has marked its job interrupted. Its heartbeat sees the job is no longer its own and stops it, and the job
+    # keeps the outcome the other instance recorded; the head is free for the next sweep.
+    make, url = shared
+    head = make("head-1", ("hardware",)).start()
+    long, _ = head.store.create_job("zsweep", {"kind": "zsweep", "z_um": {"start": 0, "stop": 400, "step": 1},
+                                               "outputs": ["sff"]}, lane="hardware")
+    head.queue.wake()
+    wait_for(lambda: head.store.job(long.id).done >= 2, 30, "the sweep to acquire")
+    other = Store(head.store.data_dir, url, instance="farm-1")
+    other.finish(long.id, "interrupted", "the service instance head-1 running the job stopped renewing its lease")
+    other.close()
+    short, _ = head.store.create_job("zsweep", {"kind": "zsweep", "z_um": [0, 10, 20], "outputs": ["sff"]},
+                                     lane="hardware")
+    head.queue.wake()
+    wait_for(lambda: head.store.job(short.id).state == "succeeded", 60, "the next sweep to run")
+    record = head.store.job(long.id)
+    assert record.state == "interrupted" and record.error.startswith("the service instance head-1")
+    assert record.done < 401  # stopped, not acquired to its end
