@@ -322,3 +322,9 @@ def test_a_configured_store_is_the_configurations(tmp_path):
     assert (store.backend, store.head, store.instance, job.head) == ("sqlite", "cell-3", "pc-3", "cell-3")
     store.close()
     assert (tmp_path / "queue.sqlite").exists() and not (tmp_path / "data" / "omm3d.sqlite").exists()
+
+
+def test_an_unreachable_database_is_a_clear_error(tmp_path):
+    # A socket directory with no server in it: libpq's own reason, named after the setting.
+    with pytest.raises(ValueError, match=r"jobstore.url: cannot connect to the database: .*No such file"):
+        Store(tmp_path, f"postgresql://omm3d@/omm3d?host={tmp_path}")

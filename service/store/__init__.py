@@ -21,7 +21,7 @@ from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Mapping, TypeVar
+from typing import Callable, ContextManager, Iterable, Iterator, Mapping, TypeVar
 
 import sqlalchemy as sa
 
@@ -202,7 +202,7 @@ class Store:
         self._lock = threading.RLock()
         self._conn = self._engine.connect() if self.backend == "sqlite" else None
         self._sqlite = _Db(self, self._conn.connection.dbapi_connection) if self._conn is not None else None
-        with self._engine.connect() if self._conn is None else nullcontext(self._conn) as conn:
+        with self._connect_for_migration() as conn:
             conn.exec_driver_sql("BEGIN IMMEDIATE" if self.backend == "sqlite" else "BEGIN")
             try:
                 if self.backend == "postgresql":
@@ -218,6 +218,15 @@ class Store:
         else:
             from psycopg.rows import dict_row
             self._row_factory = dict_row
+
+    def _connect_for_migration(self) -> ContextManager[sa.Connection]:
+        if self._conn is not None:
+            return nullcontext(self._conn)
+        try:
+            return self._engine.connect()
+        except sa.exc.OperationalError as exc:  # the server's answer, without SQLAlchemy's wrapping
+            self._engine.dispose()
+            raise ValueError(f"jobstore.url: cannot connect to the database: {str(exc.orig).strip()}") from None
 
     @classmethod
     def configured(cls, data_dir: str | Path, config: JobStoreConfig) -> "Store":
