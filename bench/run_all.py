@@ -29,6 +29,7 @@ BENCHMARKS: dict[str, list[list[str]]] = {
     "service": [["--repeat", "5"]],
     "superres": [["--threads", "2", "--repeat", "3", "--bursts", "10"]],
     "afva": [["accuracy"], ["lightfield"], ["repeat"], ["cost"], ["--write"]],
+    "stop_latency": [["--seconds", "10"]],
 }
 
 
