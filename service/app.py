@@ -17,7 +17,7 @@ from service.deps import Service
 from service.events import EventBus
 from service.files import DataDir
 from service.diskspace import DEFAULT_MIN_FREE_BYTES
-from service.limits import DEFAULT_MAX_JSON_BYTES, FailureThrottle, RequestGate
+from service.limits import DEFAULT_MAX_JSON_BYTES, FailureThrottle, RequestGate, document_space_check
 from service.queue import JobQueue, configured_lanes
 from service.stacks import DEFAULT_MAX_STACK_PIXELS
 from service.routers import calibrations, evaluations, health, jobs, keys, uploads
@@ -99,5 +99,6 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
                        upload_prefix=f"{API_PREFIX}/uploads", max_upload_bytes=max_upload_bytes,
                        max_json_bytes=max_json_bytes, throttle=throttle or FailureThrottle(), data_root=data.root,
                        min_free_bytes=min_free_bytes)
+    document_space_check(app, f"{API_PREFIX}/")
     dashboard.mount(app)
     return app

@@ -32,6 +32,7 @@ import anyio.to_thread
 from starlette.exceptions import HTTPException
 from starlette.routing import Match, Mount
 
+from api_schemas.common import error_responses
 from drivers.camera.base import Camera
 from drivers.camera.simulated import EXPOSURE_RANGE_US, GAIN_RANGE_DB, SimulatedCamera
 from service.auth import AuthError, authenticate
@@ -233,6 +234,25 @@ def _allowed_methods(scope) -> set[str]:
     routes = [route for route in getattr(scope.get("app"), "routes", ()) if not isinstance(route, Mount)]
     return {method for method in _METHODS
             if any(route.matches({**scope, "method": method})[0] is Match.FULL for route in routes)}
+
+
+def document_space_check(app, prefix: str) -> None:
+    """Make ``app``'s OpenAPI document the 507 of :meth:`RequestGate._short_of_space` on every operation it applies
+    to (each ``POST`` under ``prefix`` but the instrument commands): the routes' own ``responses`` do not know it."""
+    build = app.openapi
+    _507 = {"description": error_responses(507)[507]["description"],
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorResponse"}}}}
+
+    def openapi() -> dict:
+        first = app.openapi_schema is None
+        spec = build()  # FastAPI builds it once and keeps it in app.openapi_schema
+        if first:
+            for path, item in spec["paths"].items():
+                if "post" in item and path.startswith(prefix) and not path.startswith(f"{prefix}instrument/"):
+                    item["post"]["responses"].setdefault("507", _507)
+        return spec
+
+    app.openapi = openapi
 
 
 def _too_large(limit: int) -> str:

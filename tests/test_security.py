@@ -177,6 +177,9 @@ def test_every_operation_of_the_openapi_needs_a_key_before_its_body_is_read(serv
                                        headers={"Content-Type": "application/json"})
             assert answer.status_code == 401, (method, path, answer.text)
             assert {"400", "401", "413", "429"} <= set(operation["responses"]), (method, path)
+            # The free-space check's 507 on what writes data: every POST but the instrument's commands.
+            writes = method == "POST" and not path.startswith("/api/v1/instrument/")
+            assert ("507" in operation["responses"]) == writes, (method, path)
             assert operation["security"], (method, path)
 
 
