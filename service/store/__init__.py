@@ -390,14 +390,15 @@ class Store:
         return [_job_of(r) for r in self._rows("remote_jobs", owner=self.instance, since=finished_since)]
 
     def heartbeat(self, lease_s: float = DEFAULT_LEASE_S) -> tuple[set[str], set[str]]:
-        """Renew the leases of this instance's running jobs and heads for ``lease_s``.
+        """Renew the leases of this instance's running jobs and heads for ``lease_s`` (those past half of it).
 
-        Returns the ids of the jobs renewed (a job of this instance missing from them is no longer its to run) and
-        of those among them that someone asked to cancel (:meth:`request_cancel`).
+        Returns the ids of the jobs this instance holds (one it runs that is missing from them is no longer its to
+        run) and of those among them that someone asked to cancel (:meth:`request_cancel`).
         """
         with self._transaction() as db:
-            rows = db.rows("renew_jobs", owner=self.instance, lease_s=lease_s)
-            db.run("renew_heads", owner=self.instance, lease_s=lease_s)
+            for name in ("renew_jobs", "renew_heads"):
+                db.run(name, owner=self.instance, lease_s=lease_s, half_s=lease_s / 2)
+            rows = db.rows("owned_jobs", owner=self.instance)
         return {r["id"] for r in rows}, {r["id"] for r in rows if r["cancel_requested"]}
 
     def claim_head(self, head: str, lease_s: float = DEFAULT_LEASE_S) -> str | None:

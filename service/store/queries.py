@@ -129,13 +129,17 @@ def _remote_jobs(dialect: sa.Dialect) -> sa.Executable:
                         sa.select(jobs).where(jobs.c.finished_at >= _p("since"), others))
 
 
-def _renew_jobs(dialect: sa.Dialect) -> sa.Executable:
-    return (jobs.update().where(jobs.c.owner == _p("owner"), jobs.c.state == "running")
-            .values(lease_until=db_now(dialect) + _p("lease_s")).returning(jobs.c.id, jobs.c.cancel_requested))
+def _renew(table: sa.Table, owner: sa.Column, *where: sa.ColumnElement[bool]
+           ) -> Callable[[sa.Dialect], sa.Executable]:
+    # Only leases past their first half: an idle instance then writes its head's lease once per half lease (an
+    # embedded PC's SSD sees a page every 15 s, not every heartbeat), a running job's as often.
+    return lambda dialect: table.update().where(
+        owner == _p("owner"), *where, table.c.lease_until < db_now(dialect) + _p("half_s")).values(
+        lease_until=db_now(dialect) + _p("lease_s"))
 
 
-def _renew_heads(dialect: sa.Dialect) -> sa.Executable:
-    return heads.update().where(heads.c.instance == _p("owner")).values(lease_until=db_now(dialect) + _p("lease_s"))
+def _owned_jobs(dialect: sa.Dialect) -> sa.Executable:
+    return sa.select(jobs.c.id, jobs.c.cancel_requested).where(jobs.c.owner == _p("owner"), jobs.c.state == "running")
 
 
 def _head(dialect: sa.Dialect) -> sa.Executable:
@@ -201,8 +205,9 @@ STATEMENTS: dict[str, Callable[..., sa.Executable]] = {
     "job": _job, "set_job": _set_job, "insert_job": _insert_job, "idempotency": _idempotency,
     "insert_idempotency": _insert(idempotency), "list_jobs": _list_jobs, "claim": _claim, "finish": _finish,
     "request_cancel": _request_cancel, "interrupt_own": _interrupt_own, "interrupt_expired": _interrupt_expired,
-    "remote_jobs": _remote_jobs, "renew_jobs": _renew_jobs, "renew_heads": _renew_heads, "head": _head, "take_head": _take_head,
-    "release_head": _release_head, "program": _program, "programs": _programs,
+    "remote_jobs": _remote_jobs, "renew_jobs": _renew(jobs, jobs.c.owner, jobs.c.state == "running"),
+    "renew_heads": _renew(heads, heads.c.instance), "owned_jobs": _owned_jobs, "head": _head,
+    "take_head": _take_head, "release_head": _release_head, "program": _program, "programs": _programs,
     "program_versions": _program_versions, "insert_program": _insert(programs), "add_result": _add_result,
     "results": _results, "insert_upload": _insert(uploads), "upload": _by_id(uploads),
     "insert_key": _insert(api_keys), "key": _by_id(api_keys), "keys": _keys, "revoke_key": _revoke_key,
