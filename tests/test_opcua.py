@@ -185,6 +185,11 @@ class Recorder:
     def results(self, job_id: str) -> list:
         return [e for e in self.events if getattr(e, "ResultId", None) is not None and e.ResultId.Id == job_id]
 
+    def kinds(self, job_id: str) -> list[int]:
+        """The event types' numbers (in the Machine Vision namespace) of ``job_id``'s events, in order."""
+        return [e.EventType.Identifier for e in self.events if getattr(e, "JobId", None) is not None
+                and e.JobId.Id == job_id]
+
 
 async def watch(s: Session) -> tuple[Recorder, object]:
     recorder = Recorder()
@@ -195,7 +200,8 @@ async def watch(s: Session) -> tuple[Recorder, object]:
     # A queue per item, so a state held for milliseconds (Preoperational during a Reset) is not overwritten by the
     # next one before it is published.
     await subscription.subscribe_data_change([auto_state, top_state], queuesize=20)
-    await subscription.subscribe_events(s.vision, ua.NodeId(1024, s.mv))
+    # ResultReady, JobStarted, Ready
+    await subscription.subscribe_events(s.vision, [ua.NodeId(i, s.mv) for i in (1024, 1013, 1023)])
     await asyncio.sleep(0.3)  # the initial values arrive
     return recorder, subscription
 
@@ -332,6 +338,29 @@ def test_a_job_started_over_opcua_runs_and_its_result_is_fetched_by_id(head, rec
             assert (result.PartId.Id, result.ProductId.Id, result.MeasId.Id) == ("4711", "PY-30", "m-1")
             event = events[0]
             assert (event.JobId.Id, event.ResultState, event.IsPartial) == (job_id, 1, False)
+            # JobStarted, ResultReady, Ready, in that order.
+            await until(lambda: recorder.kinds(job_id), 10, "the Ready event", [1013, 1024, 1023])
+            # The result is found by the filters it matches, and not by one it does not.
+            management = await s.vision.get_child(f"{s.mv}:ResultManagement")
+            empty = [ua.MeasIdDataType(Id=""), ua.PartIdDataType(Id=""), s.type(3002)(Id=""),
+                     s.type(3013)(Id=""), s.type(3008)(Id=""), s.type(3008)(Id=""), ua.ProductIdDataType(Id=""),
+                     ua.JobIdDataType(Id="")]
+
+            async def listed(state: int, **ids) -> list[str]:
+                arguments = list(empty)
+                for index, value in ((0, ids.get("meas")), (1, ids.get("part")), (2, ids.get("recipe")),
+                                     (6, ids.get("product")), (7, ids.get("job"))):
+                    if value is not None:
+                        arguments[index] = type(arguments[index])(Id=value)
+                found = await s.call(management, "GetResultListFiltered", ua.Variant(state, ua.VariantType.Int32),
+                                     *arguments, ua.Variant(0, ua.VariantType.UInt32),
+                                     ua.Variant(0, ua.VariantType.UInt32), ua.Variant(0, ua.VariantType.Int32))
+                assert found.StatusCode.is_good(), found.StatusCode
+                return [r.JobId.Id for r in found.OutputArguments[3].Value]
+
+            assert await listed(0, job=job_id) == [job_id]
+            assert job_id in await listed(1, part="4711", recipe="step", product="PY-30", meas="m-1")
+            assert await listed(4, job=job_id) == [] and await listed(0, job=job_id, part="other") == []
             states = [value.Text for name, value in recorder.changes if name == "auto"]
             return job_id, json.loads(result.ResultContent[0].Value), states
 
@@ -411,7 +440,8 @@ def test_bad_calls_answer_the_spec_codes_and_start_nothing(head):
             assert no_part.InputArgumentResults[1].value == ua.StatusCodes.BadInvalidArgument
             too_few = await s.call(s.auto, "StartSingleJob", ua.MeasIdDataType(Id="m"))
             assert too_few.StatusCode.value == ua.StatusCodes.BadArgumentsMissing
-            await until(lambda: len(recorder.events) >= 4, 10, "the diagnostic events")
+            assert (await s.cause(s.auto, "Stop")).StatusCode.value == ua.StatusCodes.BadInvalidState  # Ready
+            await until(lambda: len(recorder.events) >= 5, 10, "the diagnostic events")
             assert "RecipeId: no program 'no-such-program'" in recorder.events[0].Message.Text
             assert _job_count(head) == before
             # Busy: one job runs, a second start is refused and queues nothing.

@@ -49,6 +49,12 @@ _POLICIES = {"Basic256Sha256_SignAndEncrypt": ua.SecurityPolicyType.Basic256Sha2
              "Basic256Sha256_Sign": ua.SecurityPolicyType.Basic256Sha256_Sign,
              "None": ua.SecurityPolicyType.NoSecurity}
 _START_ARGS = ("MeasId", "PartId", "RecipeId", "ProductId", "Parameters")
+_RECIPE_LIST_ARGS = ("ExternalId", "ProductId", "IsPrepared", "MaxResults", "StartIndex", "Timeout")
+_RESULT_LIST_ARGS = ("ResultState", "MeasId", "PartId", "ExternalRecipeId", "InternalRecipeId",
+                     "ExternalConfigurationId", "InternalConfigurationId", "ProductId", "JobId", "MaxResults",
+                     "StartIndex", "Timeout")
+RESULT_LIST_SCAN = 1000
+"""GetResultListFiltered searches the newest results this many deep."""
 _SPEC_FIELDS = {"serial": 1, "program": 2, "version": 2, "sha256": 2, "part_id": 3, "context": 4}
 """Which StartSingleJob argument a refused field of the program run came from."""
 
@@ -85,6 +91,8 @@ class OpcUaServer:
         self._unanswered: str | None = None
         """The devices that did not answer the last UNANSWERED_POLLS status reads (cleared when they answer)."""
         self._misses = 0
+        self._running: set[str] = set()
+        """The hardware jobs whose start was announced (a job may report ``running`` more than once)."""
         self._values: dict[str, Any] = {}
 
     # -- lifecycle (called from the service's thread) ---------------------------------------------------------
@@ -181,7 +189,7 @@ class OpcUaServer:
                               (await self._child(vision, "RecipeManagement"),
                                {"GetRecipeListFiltered": self._recipe_list}),
                               (await self._child(vision, "ResultManagement"),
-                               {"GetResultById": self._result_by_id,
+                               {"GetResultById": self._result_by_id, "GetResultListFiltered": self._result_list,
                                 "GetResultComponentsById": self._result_components})):
             for name, handler in names.items():
                 handlers[(await self._child(parent, name)).nodeid] = handler
@@ -305,9 +313,11 @@ class OpcUaServer:
             self._fault = fault
             await self._inform(f"device fault in job {job.id}: {fault}", 700)
         _, auto = await self._refresh()
-        if job.state == "running" and job.lane == "hardware":
+        if job.state == "running" and job.lane == "hardware" and job.id not in self._running:
+            self._running.add(job.id)
             await self._fire("started", job, f"job {job.id} started")
         if job.state in model.RESULT_STATES:
+            self._running.discard(job.id)
             if job.lane == "hardware" and self._values.get("CurrentJobId") == job.id:
                 await self._set("CurrentJobId", "")
             if job.kind == "program":
@@ -407,7 +417,7 @@ class OpcUaServer:
         self._require("operator")
         _argument_count(args, _START_ARGS)
         meas, part, recipe, product, parameters = args
-        ids = [_identifier(value, i) for i, value in enumerate((meas, part, recipe, product))]
+        ids = [_identifier(value, _START_ARGS, i) for i, value in enumerate((meas, part, recipe, product))]
         if not ids[2]:
             raise MethodRefused(ua.StatusCodes.BadInvalidArgument,
                                 "RecipeId: give the name of a program (RecipeManagement.GetRecipeListFiltered "
@@ -520,9 +530,9 @@ class OpcUaServer:
     async def _recipe_list(self, *args: Any) -> list[ua.Variant]:
         """Every program's current version as a prepared recipe: Id = name, Version, Hash = SHA-256."""
         self._require("viewer")
-        _argument_count(args, ("ExternalId", "ProductId", "IsPrepared", "MaxResults", "StartIndex", "Timeout"))
-        wanted = _identifier(args[0], 0)
-        max_results, start = int(args[3] or 0), int(args[4] or 0)
+        _argument_count(args, _RECIPE_LIST_ARGS)
+        wanted = _identifier(args[0], _RECIPE_LIST_ARGS, 0)
+        max_results, start = _page(args, 3)
         programs = [p for p in await asyncio.to_thread(self.svc.store.programs) if not wanted or p.name == wanted]
         page = programs[start:start + max_results] if max_results else programs[start:]
         recipe = self._type("RecipeIdInternalDataType")
@@ -530,7 +540,7 @@ class OpcUaServer:
                    for p in page]
         return [ua.Variant(start + len(page) >= len(programs), ua.VariantType.Boolean),
                 ua.Variant(len(page), ua.VariantType.UInt32), ua.Variant(0, ua.VariantType.UInt32),
-                ua.Variant(recipes), ua.Variant(0, ua.VariantType.Int32)]
+                ua.Variant(recipes, ua.VariantType.ExtensionObject), ua.Variant(0, ua.VariantType.Int32)]
 
     async def _result_by_id(self, *args: Any) -> list[ua.Variant]:
         """The result (ResultDataType) with its content (:meth:`_content`). Handles are not kept (0): a result
@@ -541,6 +551,35 @@ class OpcUaServer:
         result = await asyncio.to_thread(self._result, job)
         result.ResultContent = [ua.Variant(await asyncio.to_thread(self._content, job), ua.VariantType.String)]
         return [ua.Variant(0, ua.VariantType.UInt32), ua.Variant(result), ua.Variant(0, ua.VariantType.Int32)]
+
+    async def _result_list(self, *args: Any) -> list[ua.Variant]:
+        """The results (newest first, among the newest RESULT_LIST_SCAN) whose ResultState (0: any), MeasId,
+        PartId, ExternalRecipeId, ProductId and JobId are those given (an empty one matches all); the
+        configuration ids and InternalRecipeId are not filtered on (the head has one configuration; the recipe's
+        name is the external id)."""
+        self._require("viewer")
+        _argument_count(args, _RESULT_LIST_ARGS)
+        if not isinstance(args[0] or 0, int):
+            raise MethodRefused(ua.StatusCodes.BadInvalidArgument, "ResultState: an Int32", 0,
+                                ua.StatusCodes.BadTypeMismatch)
+        wanted = {name: _identifier(args[i], _RESULT_LIST_ARGS, i)
+                  for i, name in ((1, "MeasId"), (2, "PartId"), (3, "ExternalRecipeId"), (7, "ProductId"),
+                                  (8, "JobId"))}
+        state = args[0] or 0
+        max_results, start = _page(args, 9)
+
+        def select() -> tuple[list[Any], bool]:
+            jobs, _ = self.svc.store.list_jobs(list(model.RESULT_STATES), limit=RESULT_LIST_SCAN,
+                                               program=wanted["ExternalRecipeId"] or None)
+            found = [r for r in map(self._result, jobs) if (not state or r.ResultState == state) and all(
+                not value or getattr(r, name).Id == value for name, value in wanted.items())]
+            page = found[start:start + max_results] if max_results else found[start:]
+            return page, start + len(page) >= len(found)
+
+        page, complete = await asyncio.to_thread(select)
+        return [ua.Variant(complete, ua.VariantType.Boolean), ua.Variant(len(page), ua.VariantType.UInt32),
+                ua.Variant(0, ua.VariantType.UInt32), ua.Variant(page, ua.VariantType.ExtensionObject),
+                ua.Variant(0, ua.VariantType.Int32)]
 
     async def _result_components(self, *args: Any) -> list[ua.Variant]:
         self._require("viewer")
@@ -630,6 +669,15 @@ def _argument_count(args: tuple, names: tuple[str, ...]) -> None:
         raise MethodRefused(ua.StatusCodes.BadTooManyArguments, f"takes {len(names)} arguments, got {len(args)}")
 
 
+def _page(args: tuple, index: int) -> tuple[int, int]:
+    """MaxResults (0: all) and StartIndex, the arguments ``index`` and ``index + 1``."""
+    for i in (index, index + 1):
+        if not isinstance(args[i] or 0, int) or (args[i] or 0) < 0:
+            raise MethodRefused(ua.StatusCodes.BadInvalidArgument, "MaxResults and StartIndex: UInt32", i,
+                                ua.StatusCodes.BadTypeMismatch)
+    return args[index] or 0, args[index + 1] or 0
+
+
 def _cause(args: tuple) -> tuple[int, str]:
     _argument_count(args, ("Cause", "CauseDescription"))
     cause, description = args
@@ -639,14 +687,14 @@ def _cause(args: tuple) -> tuple[int, str]:
     return cause, description or ""
 
 
-def _identifier(value: Any, index: int) -> str:
-    """The ``Id`` of one of StartSingleJob's identifier structures (empty if unset)."""
+def _identifier(value: Any, names: tuple[str, ...], index: int) -> str:
+    """The ``Id`` of an identifier structure, the method's argument ``index`` (of ``names``); empty if unset."""
     identifier = getattr(value, "Id", None)
     if value is None or identifier is None:
         return ""
     if not isinstance(identifier, str):
-        raise MethodRefused(ua.StatusCodes.BadInvalidArgument, f"{_START_ARGS[index]}: Id must be a String",
-                            index, ua.StatusCodes.BadTypeMismatch)
+        raise MethodRefused(ua.StatusCodes.BadInvalidArgument, f"{names[index]}: Id must be a String", index,
+                            ua.StatusCodes.BadTypeMismatch)
     return identifier.strip()
 
 
