@@ -452,6 +452,11 @@ def test_bad_calls_answer_the_spec_codes_and_start_nothing(head):
             assert _job_count(head) == before + 1
             assert (await s.cause(s.auto, "Abort")).StatusCode.is_good()
             await until(lambda: s.states(), JOB_TIMEOUT_S, "Ready after Abort", ("Operational", "Ready"))
+            # Nothing is a client's to write: not the state a PLC relies on, not a live variable.
+            state = await s.auto.get_child("0:CurrentState")
+            with pytest.raises(ua.UaStatusCodeError) as denied:
+                await state.write_value(ua.LocalizedText("Ready"))
+            assert denied.value.code == ua.StatusCodes.BadUserAccessDenied
         async with session(head, "viewer") as viewer:
             refused = await viewer.start()
             assert refused.StatusCode.value == ua.StatusCodes.BadUserAccessDenied

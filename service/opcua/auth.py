@@ -16,6 +16,7 @@ import logging
 from contextvars import ContextVar
 from dataclasses import dataclass
 
+from asyncua import ua
 from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
 
 from service.auth import ROLES, AuthError, authenticate
@@ -31,6 +32,8 @@ class KeyUser(User):
     key_id: str | None = None
     omm3d_role: str = "viewer"
 
+
+_WRITE = ua.NodeId(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary)
 
 CALLER: ContextVar[KeyUser | None] = ContextVar("omm3d_opcua_caller", default=None)
 """The user of the request being served (set by :class:`CallerRuleset`)."""
@@ -57,10 +60,15 @@ class ApiKeyUserManager:
 
 
 class CallerRuleset(SimpleRoleRuleset):
-    """asyncua's role rules, and the hand-over of the caller to the method handlers."""
+    """asyncua's role rules, no writes, and the hand-over of the caller to the method handlers.
+
+    Nothing in the address space is a client's to write (the states, the live variables, the Machine Vision
+    variables that the NodeSet2 marks writable): every Write request is refused, whatever the role."""
 
     def check_validity(self, user: User, action_type: object, body: object) -> bool:
         CALLER.set(user if isinstance(user, KeyUser) else None)
+        if action_type == _WRITE:
+            return False
         return super().check_validity(user, action_type, body)
 
 
