@@ -304,19 +304,22 @@ class OpcUaServer:
             return
         if event["type"] != "state":
             return
+        # The state the event announces: the stored one may already be later (a job that ended since), and each
+        # state is announced once.
+        state = event["state"]
         before = self._values.get("auto")
-        if job.state == "running" and job.lane == "hardware":
+        if state == "running" and job.lane == "hardware":
             await self._set("CurrentJobId", job.id)
             await self._set("JobProgress", 0.0)
-        fault = model.device_fault(job.state, job.lane, job.error)
+        fault = model.device_fault(state, job.lane, job.error)
         if fault is not None and self._fault is None:
             self._fault = fault
             await self._inform(f"device fault in job {job.id}: {fault}", 700)
         _, auto = await self._refresh()
-        if job.state == "running" and job.lane == "hardware" and job.id not in self._running:
+        if state == "running" and job.lane == "hardware" and job.id not in self._running:
             self._running.add(job.id)
             await self._fire("started", job, f"job {job.id} started")
-        if job.state in model.RESULT_STATES:
+        if state in model.RESULT_STATES:
             self._running.discard(job.id)
             if job.lane == "hardware" and self._values.get("CurrentJobId") == job.id:
                 await self._set("CurrentJobId", "")
