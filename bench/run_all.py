@@ -30,6 +30,7 @@ BENCHMARKS: dict[str, list[list[str]]] = {
     "superres": [["--threads", "2", "--repeat", "3", "--bursts", "10"]],
     "afva": [["accuracy"], ["lightfield"], ["repeat"], ["cost"], ["--write"]],
     "stop_latency": [["--seconds", "10"]],
+    "store": [["--rounds", "15", "--jobs", "200", "--postgres", "--write"]],
 }
 
 
