@@ -282,6 +282,74 @@ def test_keys_hashed_roles_and_revocation(tmp_path):
     store.close()
 
 
+def test_a_database_of_schema_4_gets_the_audit_trail_and_keeps_its_rows(tmp_path):
+    # Version 4 as it was: no audit table, no jobs.submitted_by, no api_keys.expires_at.
+    Store(tmp_path).close()
+    with sqlite3.connect(tmp_path / "omm3d.sqlite") as db:
+        db.executescript("""DROP TABLE audit; ALTER TABLE jobs DROP COLUMN submitted_by;
+            ALTER TABLE api_keys DROP COLUMN expires_at; UPDATE schema_version SET version = 4;
+            INSERT INTO jobs (id, kind, state, spec, created_at)
+                VALUES ('j_0123456789ab', 'zsweep', 'queued', '{}', 1.0);
+            INSERT INTO api_keys (id, hash, role, label, created_at) VALUES ('0badc0de', 'h', 'viewer', 'old', 2.0);""")
+    store = Store(tmp_path)
+    assert store.job("j_0123456789ab").submitted_by is None and store.key("0badc0de").expires_at is None
+    assert store.audit_trail() == ([], 0)
+    assert store.revoke_key("0badc0de", "cli")
+    [line], _ = store.audit_trail()
+    assert (line.actor, line.action, line.target) == ("cli", "key.revoked", "0badc0de")
+    store.close()
+
+
+def test_every_change_the_store_audits_is_written_with_its_line_or_not_at_all(store, monkeypatch):
+    issue_key(store, "admin", "service PC")
+    [admin] = store.keys()
+    job, _ = store.create_job("zsweep", {"kind": "zsweep"}, actor=admin.id)
+    store.add_program_version("flatness", "ab" * 32, {"steps": []}, f"api:{admin.id}")
+    store.add_program_version("flatness", "cd" * 32, {"steps": [1]}, "file:programs/flatness.toml")
+    store.finish(job.id, "succeeded")
+    assert store.delete_job(job.id, admin.id).id == job.id
+    lines, total = store.audit_trail()
+    assert total == 5 and [(r.actor, r.actor_label, r.action, r.target) for r in lines[::-1]] == [
+        ("system", "", "key.created", admin.id), (admin.id, "service PC", "job.submitted", job.id),
+        (admin.id, "service PC", "program.created", "flatness/1"), ("file", "", "program.changed", "flatness/2"),
+        (admin.id, "service PC", "job.deleted", job.id)]
+    assert lines[1].detail == f"sha256 {'cd' * 6} from programs/flatness.toml"
+    assert store.job(job.id) is None
+
+    # An audit line that cannot be written takes its change back with it.
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk full")
+    monkeypatch.setattr("service.store._Db.audit", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        store.create_job("zsweep", {"kind": "zsweep"}, actor=admin.id)
+    with pytest.raises(RuntimeError, match="disk full"):
+        store.revoke_key(admin.id, admin.id)
+    assert store.list_jobs()[1] == 0 and store.key(admin.id).revoked_at is None
+    assert store.audit_trail()[1] == 5
+
+
+def test_audit_lines_filter_by_time_actor_and_action_newest_first(store):
+    for actor, action in (("a", "x"), ("b", "x"), ("a", "y"), ("a", "x")):
+        store.record(actor, action, "t")
+    middle = store.audit_trail()[0][1].at  # the third line's time
+    page, total = store.audit_trail(actor="a", action="x", limit=1)
+    assert total == 2 and [r.seq for r in page] == [4]
+    assert [r.seq for r in store.audit_trail(actor="a", action="x", limit=1, offset=1)[0]] == [1]
+    assert [r.seq for r in store.audit_trail(since=middle)[0]] == [4, 3]
+
+
+def test_a_key_past_its_expiry_is_refused_naming_when(store, monkeypatch):
+    key, record = issue_key(store, "viewer", "visitor", expires_in_days=2)
+    assert record.expires_at == record.created_at + 2 * 86400
+    assert authenticate(store, key) == record
+    monkeypatch.setattr("service.auth.time.time", lambda: record.expires_at)
+    with pytest.raises(AuthError, match=rf"^API key {record.id} expired at \d{{4}}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00$"):
+        authenticate(store, key)
+    for days in (0, -1, 3651):
+        with pytest.raises(ValueError, match=rf"^expires_in_days: must be more than 0 and at most 3650, got {days}$"):
+            issue_key(store, "viewer", expires_in_days=days)
+
+
 def test_atomic_path_leaves_nothing_under_the_final_name_on_failure(tmp_path):
     target = tmp_path / "depth.tiff"
     with pytest.raises(RuntimeError):

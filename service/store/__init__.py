@@ -61,6 +61,8 @@ class JobRecord:
     """The head it was submitted for (its hardware jobs run only on the instance that owns that head)."""
     owner: str | None = None
     """The service instance that claimed it."""
+    submitted_by: str | None = None
+    """The actor that submitted it (:class:`AuditRecord`'s ``actor``); ``None`` before schema version 5."""
 
     @property
     def progress(self) -> dict:
@@ -112,6 +114,32 @@ class KeyRecord:
     label: str
     created_at: float
     revoked_at: float | None = None
+    expires_at: float | None = None
+    """When it stops authenticating (epoch seconds); ``None``: never."""
+
+
+@dataclass
+class AuditRecord:
+    """One line of the audit trail."""
+
+    seq: int
+    at: float
+    actor: str
+    """A key id, or what acted without one: ``system`` (the service itself: start-up key, retention), ``cli``
+    (``omm3d`` commands on the data directory), ``file`` (program files loaded at start)."""
+    actor_label: str
+    """The key's label when the line was written."""
+    action: str
+    target: str | None
+    detail: str
+
+
+SYSTEM = "system"
+"""The actor of what the service does by itself."""
+
+
+class StillActive(Exception):
+    """A job or upload that a queued or running job needs cannot be deleted (yet)."""
 
 
 class IdempotencyConflict(Exception):
@@ -294,13 +322,14 @@ class Store:
     # -- jobs ------------------------------------------------------------------------------------------------
     def create_job(self, kind: str, spec: dict, *, lane: str | None = None,
                    program: ProgramRecord | None = None, idempotency: tuple[str, str, str] | None = None,
-                   head: str | None = None) -> tuple[JobRecord, bool]:
+                   head: str | None = None, actor: str | None = None) -> tuple[JobRecord, bool]:
         """Insert a queued job; with ``idempotency=(scope, key, request_hash)`` a repeat returns the first job.
 
         ``lane`` is the worker that takes it (:meth:`claim_next`); ``head`` the head it is for (default: this
         store's); ``program`` the program version a ``program`` job runs (its name, version and hash are kept on
         the job). Returns the job and whether it was created now. Raises :class:`IdempotencyConflict` when the
         key was used with a different request. Keys are unique across every instance sharing the database.
+        ``actor`` is who submits it (``submitted_by``, and the audit line written with it).
         """
         def work(db: _Db) -> tuple[JobRecord, bool]:
             if idempotency is not None:
@@ -311,12 +340,16 @@ class Store:
                         raise IdempotencyConflict(key, row["job_id"])
                     return db.job(row["job_id"]), False
             job = JobRecord(id=new_id("j"), kind=kind, state="queued", spec=spec, created_at=time.time(), lane=lane,
-                            head=head or self.head)
+                            head=head or self.head, submitted_by=actor)
             if program is not None:
                 job.program, job.program_version, job.program_sha256 = program.name, program.version, program.sha256
             db.run("insert_job", v_id=job.id, v_kind=kind, v_state=job.state, v_spec=json.dumps(spec),
                    v_created_at=job.created_at, v_lane=lane, v_program=job.program,
-                   v_program_version=job.program_version, v_program_sha256=job.program_sha256, v_head=job.head)
+                   v_program_version=job.program_version, v_program_sha256=job.program_sha256, v_head=job.head,
+                   v_submitted_by=actor)
+            if actor is not None:
+                db.audit(actor, "job.submitted", job.id, kind if job.program is None else
+                         f"{kind} {job.program} v{job.program_version}")
             if idempotency is not None:
                 db.run("insert_idempotency", v_scope=scope, v_key=key, v_request_hash=request_hash, v_job_id=job.id,
                        v_created_at=job.created_at)
@@ -423,7 +456,8 @@ class Store:
                             ) -> tuple[ProgramRecord, bool]:
         """Make ``definition`` the current version of program ``name``, unless its hash is the current one's.
 
-        Returns the current version and whether it was created now (versions count from 1 and never change).
+        Returns the current version and whether it was created now (versions count from 1 and never change). A new
+        version is audited as its ``source`` says: ``api:KEY_ID`` by that key, ``file:PATH`` by ``file``.
         """
         def work(db: _Db) -> tuple[ProgramRecord, bool]:
             current = db.program(name, None)
@@ -432,6 +466,10 @@ class Store:
             record = ProgramRecord(name=name, version=(current.version if current else 0) + 1, sha256=sha256,
                                    definition=definition, created_at=time.time(), source=source)
             db.run("insert_program", **_values({**asdict(record), "definition": json.dumps(definition)}))
+            kind, _, where = source.partition(":")
+            db.audit(where if kind == "api" else kind, "program.created" if record.version == 1 else
+                     "program.changed", f"{name}/{record.version}", f"sha256 {sha256[:12]}" + (
+                         f" from {where}" if kind != "api" else ""))
             return record, True
         return self._retrying(work)
 
@@ -460,13 +498,82 @@ class Store:
     def add_upload(self, upload: UploadRecord) -> None:
         self._run("insert_upload", **_values({**asdict(upload), "shape": json.dumps(upload.shape)}))
 
+    # -- deletion and retention ------------------------------------------------------------------------------
+    def delete_job(self, job_id: str, actor: str, detail: str = "", *, dry_run: bool = False) -> JobRecord | None:
+        """Delete a finished job's record, its result list and idempotency keys, and audit it, in one transaction;
+        ``None`` if there is no such job. The caller deletes its files after this returns (a crash in between
+        leaves files without a record, which :func:`service.retention.sweep_orphans` removes at the next start).
+
+        Raises :class:`StillActive` for a queued or running job, or one that a queued or running ``reprocess``
+        reads the raw data of. ``dry_run``: the same checks, nothing deleted.
+        """
+        with self._transaction() as db:
+            job = db.job(job_id)
+            if job is None:
+                return None
+            if job.state in ACTIVE_STATES:
+                raise StillActive(f"job {job_id} is {job.state}; cancel it first")
+            db.check_unused(job_id, "job")
+            if dry_run:
+                return job
+            for name in ("delete_results", "delete_idempotency", "delete_job"):
+                db.run(name, id_=job_id)
+            db.audit(actor, "job.deleted", job_id, detail or f"{job.kind}, {job.state}")
+            return job
+
+    def delete_upload(self, upload_id: str, actor: str, detail: str = "", *, dry_run: bool = False
+                      ) -> UploadRecord | None:
+        """As :meth:`delete_job` for an upload; :class:`StillActive` while a queued or running job reads it."""
+        with self._transaction() as db:
+            row = db.row("upload", id_=upload_id)
+            if row is None:
+                return None
+            db.check_unused(upload_id, "upload")
+            if not dry_run:
+                db.run("delete_upload", id_=upload_id)
+                db.audit(actor, "upload.deleted", upload_id, detail or row["filename"])
+            return UploadRecord(**{**row, "shape": json.loads(row["shape"])})
+
+    def finished_before(self, before: float) -> list[str]:
+        """The ids of this instance's jobs (or no instance's) that finished before ``before`` (epoch seconds),
+        oldest first."""
+        return [r["id"] for r in self._rows("old_jobs", before=before, owner=self.instance)]
+
+    def check_unused(self, ident: str, what: str) -> None:
+        """:class:`StillActive` if a queued or running job reads the ``job`` (reprocess) or ``upload`` ``ident``."""
+        with self._connection() as db:
+            db.check_unused(ident, what)
+
+    def uploaded_before(self, before: float) -> list[str]:
+        """The ids of the uploads made before ``before`` (epoch seconds), oldest first."""
+        return [r["id"] for r in self._rows("old_uploads", before=before)]
+
+    # -- audit trail -----------------------------------------------------------------------------------------
+    def record(self, actor: str, action: str, target: str | None = None, detail: str = "") -> None:
+        """An audit line for a change the store does not make itself (a software stop, a reconnect ...)."""
+        with self._transaction() as db:
+            db.audit(actor, action, target, detail)
+
+    def audit_trail(self, *, since: float | None = None, actor: str | None = None, action: str | None = None,
+                    limit: int = 50, offset: int = 0) -> tuple[list[AuditRecord], int]:
+        """Newest first, from ``since`` (epoch seconds) on; with the total count of the lines that match."""
+        shape = (since is not None, actor is not None, action is not None)
+        values = {"since": since, "actor": actor, "action": action}
+        with self._connection() as db:
+            total = db.row("audit", *shape, True, **values)
+            rows = db.rows("audit", *shape, False, **values, limit=limit, offset=offset)
+        return [AuditRecord(**r) for r in rows], total["n"]
+
     def upload(self, upload_id: str) -> UploadRecord | None:
         rows = self._rows("upload", id_=upload_id)
         return UploadRecord(**{**rows[0], "shape": json.loads(rows[0]["shape"])}) if rows else None
 
     # -- API keys --------------------------------------------------------------------------------------------
-    def add_key(self, key: KeyRecord) -> None:
-        self._run("insert_key", **_values(asdict(key)))
+    def add_key(self, key: KeyRecord, actor: str = SYSTEM) -> None:
+        expiry = "" if key.expires_at is None else f", expires {utc(key.expires_at).isoformat()}"
+        with self._transaction() as db:
+            db.run("insert_key", **_values(asdict(key)))
+            db.audit(actor, "key.created", key.id, f"{key.role} {key.label!r}{expiry}")
 
     def key(self, key_id: str) -> KeyRecord | None:
         rows = self._rows("key", id_=key_id)
@@ -475,8 +582,12 @@ class Store:
     def keys(self) -> list[KeyRecord]:
         return [KeyRecord(**r) for r in self._rows("keys")]
 
-    def revoke_key(self, key_id: str) -> bool:
-        return self._run("revoke_key", id_=key_id, now_s=time.time()) == 1
+    def revoke_key(self, key_id: str, actor: str = SYSTEM) -> bool:
+        with self._transaction() as db:
+            revoked = db.run("revoke_key", id_=key_id, now_s=time.time()) == 1
+            if revoked:
+                db.audit(actor, "key.revoked", key_id)
+            return revoked
 
 
 _PROGRESS = ("phase", "done", "total", "fraction", "eta_s")
@@ -534,6 +645,18 @@ class _Db:
     def program(self, name: str, version: int | None) -> ProgramRecord | None:
         row = self.row("program", version is None, name=name, version=version)
         return _program_of(row) if row is not None else None
+
+    def audit(self, actor: str, action: str, target: str | None, detail: str = "") -> None:
+        """Append an audit line in this transaction; a key's label is looked up as it is now."""
+        key = self.row("key", id_=actor)
+        self.run("insert_audit", v_at=time.time(), v_actor=actor, v_actor_label=key["label"] if key else "",
+                 v_action=action, v_target=target, v_detail=detail)
+
+    def check_unused(self, ident: str, what: str) -> None:
+        """:class:`StillActive` if a queued or running job reads the ``job`` (reprocess) or ``upload`` ``ident``."""
+        for row in self.rows("active_specs", **queries.numbered("state", list(ACTIVE_STATES))):
+            if json.loads(row["spec"]).get(what) == ident:
+                raise StillActive(f"{what} {ident} is read by job {row['id']}, which has not finished")
 
 
 def _values(record: dict) -> dict:

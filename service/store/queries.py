@@ -15,7 +15,7 @@ from typing import Callable
 import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 
-from service.store.schema import api_keys, db_now, heads, idempotency, jobs, programs, results, uploads
+from service.store.schema import api_keys, audit, db_now, heads, idempotency, jobs, programs, results, uploads
 
 ACTIVE_STATES = ("queued", "running")
 RESTART_ERROR = "the service stopped while the job was running; raw data gathered so far is kept"
@@ -65,7 +65,7 @@ def _set_job(dialect: sa.Dialect, *columns: str) -> sa.Executable:
 def _insert_job(dialect: sa.Dialect) -> sa.Executable:
     return jobs.insert().values({c: _p(f"v_{c}") for c in (
         "id", "kind", "state", "spec", "created_at", "lane", "program", "program_version", "program_sha256",
-        "head")})
+        "head", "submitted_by")})
 
 
 def _idempotency(dialect: sa.Dialect) -> sa.Executable:
@@ -83,9 +83,14 @@ def _list_jobs(dialect: sa.Dialect, n_states: int, kind: bool, program: bool, co
         where.append(jobs.c.kind == _p("kind"))
     if program:
         where.append(jobs.c.program == _p("program"))
+    return _page(jobs, where, count)
+
+
+def _page(table: sa.Table, where: list, count: bool) -> sa.Executable:
+    """A listing's count, or one page of it newest first (by ``seq``)."""
     if count:
-        return sa.select(sa.func.count().label("n")).select_from(jobs).where(*where)
-    return sa.select(jobs).where(*where).order_by(jobs.c.seq.desc()).limit(_p("limit")).offset(_p("offset"))
+        return sa.select(sa.func.count().label("n")).select_from(table).where(*where)
+    return sa.select(table).where(*where).order_by(table.c.seq.desc()).limit(_p("limit")).offset(_p("offset"))
 
 
 def _claim(dialect: sa.Dialect, n_kinds: int | None, head: bool) -> sa.Executable:
@@ -201,6 +206,40 @@ def _revoke_key(dialect: sa.Dialect) -> sa.Executable:
         revoked_at=_p("now_s"))
 
 
+def _insert_audit(dialect: sa.Dialect) -> sa.Executable:
+    return audit.insert().values({c.name: _p(f"v_{c.name}") for c in audit.columns if c.name != "seq"})
+
+
+def _audit(dialect: sa.Dialect, since: bool, actor: bool, action: bool, count: bool) -> sa.Executable:
+    where = []
+    if since:
+        where.append(audit.c.at >= _p("since"))
+    if actor:
+        where.append(audit.c.actor == _p("actor"))
+    if action:
+        where.append(audit.c.action == _p("action"))
+    return _page(audit, where, count)
+
+
+def _active_specs(dialect: sa.Dialect) -> sa.Executable:
+    return sa.select(jobs.c.id, jobs.c.spec).where(one_of(jobs.c.state, "state", len(ACTIVE_STATES)))
+
+
+def _delete_where(table: sa.Table, column: str) -> Callable[[sa.Dialect], sa.Executable]:
+    return lambda dialect: table.delete().where(table.c[column] == _p("id_"))
+
+
+def _old_jobs(dialect: sa.Dialect) -> sa.Executable:
+    # Finished jobs only (a queued or running one has no finished_at), of this instance or of none (cancelled
+    # before any ran them): another instance's files are in its own data directory, for its own retention.
+    return sa.select(jobs.c.id).where(jobs.c.finished_at < _p("before"), sa.or_(
+        jobs.c.owner == _p("owner"), jobs.c.owner.is_(None))).order_by(jobs.c.finished_at)
+
+
+def _old_uploads(dialect: sa.Dialect) -> sa.Executable:
+    return sa.select(uploads.c.id).where(uploads.c.created_at < _p("before")).order_by(uploads.c.created_at)
+
+
 STATEMENTS: dict[str, Callable[..., sa.Executable]] = {
     "job": _job, "set_job": _set_job, "insert_job": _insert_job, "idempotency": _idempotency,
     "insert_idempotency": _insert(idempotency), "list_jobs": _list_jobs, "claim": _claim, "finish": _finish,
@@ -211,5 +250,9 @@ STATEMENTS: dict[str, Callable[..., sa.Executable]] = {
     "program_versions": _program_versions, "insert_program": _insert(programs), "add_result": _add_result,
     "results": _results, "insert_upload": _insert(uploads), "upload": _by_id(uploads),
     "insert_key": _insert(api_keys), "key": _by_id(api_keys), "keys": _keys, "revoke_key": _revoke_key,
+    "insert_audit": _insert_audit, "audit": _audit, "active_specs": _active_specs,
+    "delete_job": _delete_where(jobs, "id"), "delete_results": _delete_where(results, "job_id"),
+    "delete_idempotency": _delete_where(idempotency, "job_id"), "delete_upload": _delete_where(uploads, "id"),
+    "old_jobs": _old_jobs, "old_uploads": _old_uploads,
 }
 """Each statement's builder by name; the builder's arguments after the dialect are the statement's shape."""

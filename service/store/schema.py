@@ -17,10 +17,11 @@ from typing import Callable
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """1: the first releases (no ``schema_version``); 2: jobs got lanes, ETA, program and evaluation columns;
 3: jobs record their head, the instance running them and its lease, and a cancel request; heads are owned;
-4: jobs are indexed by when they finished (what other instances relay to their event streams)."""
+4: jobs are indexed by when they finished (what other instances relay to their event streams);
+5: the audit trail; jobs record who submitted them, keys when they expire."""
 
 DEFAULT_HEAD = "default"
 """The head id of a configuration that names none (``[jobstore] head``); legacy hardware jobs get it."""
@@ -55,6 +56,7 @@ jobs = sa.Table(
     sa.Column("owner", sa.Text),
     sa.Column("lease_until", sa.Float),
     sa.Column("cancel_requested", sa.Integer, nullable=False, server_default=sa.text("0")),
+    sa.Column("submitted_by", sa.Text),
     sa.Index("jobs_state", "state", "seq"),
     sa.Index("jobs_lane", "state", "lane", "seq"),
     sa.Index("jobs_finished", "finished_at"),
@@ -110,7 +112,22 @@ api_keys = sa.Table(
     sa.Column("label", sa.Text, nullable=False, server_default=sa.text("''")),
     sa.Column("created_at", sa.Float, nullable=False),
     sa.Column("revoked_at", sa.Float),
+    sa.Column("expires_at", sa.Float),
 )
+
+audit = sa.Table(
+    "audit", metadata,
+    sa.Column("seq", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("at", sa.Float, nullable=False),
+    sa.Column("actor", sa.Text, nullable=False),
+    sa.Column("actor_label", sa.Text, nullable=False, server_default=sa.text("''")),
+    sa.Column("action", sa.Text, nullable=False),
+    sa.Column("target", sa.Text),
+    sa.Column("detail", sa.Text, nullable=False, server_default=sa.text("''")),
+    sa.Index("audit_at", "at"),
+    sqlite_autoincrement=True,
+)
+"""Who changed what, when: appended by the store in the transaction of the change, never updated or deleted."""
 
 heads = sa.Table(
     "heads", metadata,
