@@ -453,6 +453,8 @@ class Job(Model):
     progress: Progress
     error: str | None = Field(None, description="Why the job failed, was cancelled or interrupted.")
     warnings: list[str] = Field(default_factory=list)
+    submitted_by: str | None = Field(None, description="Who submitted it: the API key's id (`system` for the "
+                                                       "service itself); null for jobs from before this was kept.")
     program: ProgramRef | None = Field(None, description="Kind `program`: the version run and the part.")
     verdict: Verdict | None = Field(None, description="Kind `program`, once evaluated: `nok` if any characteristic "
                                                       "is out of tolerance, else `not_evaluable` if any could not "

@@ -90,6 +90,8 @@ class InstrumentStatus(Model):
 class KeyCreate(Model):
     role: Role
     label: SafeText = Field("", max_length=100, description="Who or what uses the key.")
+    expires_in_days: float | None = Field(None, gt=0, le=3650, description="The key is refused (401) this many "
+                                                                           "days after it was made; null: never.")
 
 
 class ApiKey(Model):
@@ -99,6 +101,7 @@ class ApiKey(Model):
     label: str = Field(description="Who or what uses the key.")
     created_at: datetime = Field(description="UTC.")
     revoked_at: datetime | None = Field(None, description="UTC; a revoked key is refused (401).")
+    expires_at: datetime | None = Field(None, description="UTC; from then on the key is refused (401). Null: never.")
 
 
 class NewApiKey(ApiKey):

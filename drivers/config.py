@@ -154,6 +154,17 @@ class JobStoreConfig(_Section):
         return self
 
 
+class RetentionConfig(_Section):
+    """How long the service keeps finished jobs and uploads (off by default); applied at start and daily
+    (:mod:`service.retention`)."""
+
+    keep_days: float | None = Field(None, gt=0, description="Finished jobs (record, results, raw data) and uploads "
+                                                           "older than this are deleted; None keeps them.")
+    keep_raw_days: float | None = Field(None, gt=0, description="The raw frames of finished jobs older than this "
+                                                               "are deleted, their record and results kept; None "
+                                                               "keeps them.")
+
+
 class SimulatorConfig(_Section):
     """The simulated instrument: what is under the lens and how the machine shakes. Used by simulated backends."""
 
@@ -224,6 +235,7 @@ class InstrumentConfig(_Section):
     calibration: CalibrationConfig = CalibrationConfig()
     jobstore: JobStoreConfig = JobStoreConfig()
     processing: ProcessingConfig = ProcessingConfig()
+    retention: RetentionConfig = RetentionConfig()
 
 
 class ConfigError(ValueError):

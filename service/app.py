@@ -11,7 +11,7 @@ from fastapi.responses import RedirectResponse
 from fastapi_offline import FastAPIOffline
 
 from drivers.instrument import Instrument
-from service import dashboard, errors, executor, programs
+from service import dashboard, errors, executor, programs, retention
 from service import opcua
 from service.deps import Service
 from service.events import EventBus
@@ -20,7 +20,8 @@ from service.diskspace import DEFAULT_MIN_FREE_BYTES
 from service.limits import DEFAULT_MAX_JSON_BYTES, FailureThrottle, RequestGate, document_space_check
 from service.queue import JobQueue, configured_lanes
 from service.stacks import DEFAULT_MAX_STACK_PIXELS
-from service.routers import calibrations, evaluations, health, jobs, keys, uploads
+from service.routers import audit, calibrations, evaluations, health, jobs, keys, uploads
+from service.routers import retention as retention_routes
 from service.routers import programs as program_routes
 from service.routers import instrument as instrument_routes
 from service.store import Store
@@ -62,16 +63,20 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
     data = DataDir(data_dir)
     bus = EventBus()
     job_queue = JobQueue(store, data, instrument, bus, lanes=configured_lanes(jobstore), lease_s=jobstore.lease_s)
+    retention_timer = retention.RetentionTimer(store, data, instrument.config.retention)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         instrument.open()
         programs.load_files(store, data.root)
+        retention.sweep_orphans(store, data)  # before the first upload can be under way
         job_queue.start()
+        retention_timer.start()
         try:
             with opcua.serving(app.state.service, http_url):  # when the instrument's [opcua] enables it
                 yield
         finally:
+            retention_timer.stop()
             job_queue.stop()
             executor.close_all()
             instrument.close()
@@ -85,7 +90,8 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
     app.state.service = Service(store=store, data=data, instrument=instrument, bus=bus, queue=job_queue,
                                 max_upload_bytes=max_upload_bytes, max_stack_pixels=max_stack_pixels)
     errors.install(app)
-    for module in (health, jobs, evaluations, program_routes, uploads, instrument_routes, keys, calibrations):
+    for module in (health, jobs, evaluations, program_routes, uploads, instrument_routes, keys, calibrations, audit,
+                   retention_routes):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(instrument_routes.config_router, prefix=API_PREFIX)
 

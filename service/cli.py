@@ -139,13 +139,20 @@ def _parser() -> argparse.ArgumentParser:
     create = key_commands.add_parser("create", help="print a new key (shown once)")
     create.add_argument("--role", required=True, choices=["viewer", "operator", "admin"])
     create.add_argument("--label", default="", help="who or what the key is for")
+    create.add_argument("--expires-in-days", type=float, default=None, metavar="DAYS",
+                        help="the key is refused this many days from now (default: never)")
     create.set_defaults(run=_keys_create)
     listing = key_commands.add_parser("list", help="every key's id, role and label")
     listing.set_defaults(run=_keys_list)
     revoke = key_commands.add_parser("revoke", help="revoke a key by id")
     revoke.add_argument("key_id")
     revoke.set_defaults(run=_keys_revoke)
-    for key_command in (create, listing, revoke):
+    retention = commands.add_parser("retention", help="apply the configuration's [retention] policy to a data "
+                                                      "directory now (the service does it at start and daily)")
+    _config_option(retention)
+    retention.add_argument("--dry-run", action="store_true", help="print what would be deleted, delete nothing")
+    retention.set_defaults(run=_retention)
+    for key_command in (create, listing, revoke, retention):
         key_command.add_argument("--data-dir", default=os.environ.get("OMM3D_DATA_DIR", "data"))
 
     measure = commands.add_parser(
@@ -354,17 +361,22 @@ def _serve(args: argparse.Namespace) -> int:
 
 def _keys_create(args: argparse.Namespace) -> int:
     from service.auth import create_key
+    from service.store import utc
 
-    secret, record = create_key(args.data_dir, args.role, args.label)
-    print(f"{secret}  (id {record.id}, role {record.role}; shown once)")
+    secret, record = create_key(args.data_dir, args.role, args.label, args.expires_in_days)
+    expiry = "" if record.expires_at is None else f", expires {utc(record.expires_at).isoformat(timespec='seconds')}"
+    print(f"{secret}  (id {record.id}, role {record.role}{expiry}; shown once)")
     return 0
 
 
 def _keys_list(args: argparse.Namespace) -> int:
+    import time
+
     from service.auth import list_keys
 
     for record in list_keys(args.data_dir):
-        state = "revoked" if record.revoked_at is not None else "active"
+        state = ("revoked" if record.revoked_at is not None else "expired" if record.expires_at is not None
+                 and record.expires_at <= time.time() else "active")
         print(f"{record.id}  {record.role:<8}  {state:<7}  {record.label}")
     return 0
 
@@ -374,6 +386,30 @@ def _keys_revoke(args: argparse.Namespace) -> int:
 
     revoke_key(args.data_dir, args.key_id)
     print(f"revoked {args.key_id}")
+    return 0
+
+
+def _retention(args: argparse.Namespace) -> int:
+    from service import retention
+    from service.auth import CLI
+    from service.files import DataDir
+    from service.store import Store
+
+    config = load_config(args.config)
+    store = Store.configured(args.data_dir, config.jobstore)
+    try:
+        report = retention.apply(store, DataDir(args.data_dir), config.retention, dry_run=args.dry_run,
+                                 actor=CLI)
+    finally:
+        store.close()
+    verb = "would delete" if args.dry_run else "deleted"
+    for what in ("jobs", "uploads", "raw"):
+        for ident in getattr(report, what):
+            print(f"{verb} {'raw data of ' if what == 'raw' else ''}{ident}")
+    for ident in report.skipped:
+        print(f"kept {ident}: a queued or running job reads it")
+    print(f"{verb} {len(report.jobs)} jobs, {len(report.uploads)} uploads, raw data of {len(report.raw)} jobs: "
+          f"{report.freed_bytes / (1 << 20):.1f} MiB")
     return 0
 
 

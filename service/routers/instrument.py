@@ -8,7 +8,7 @@ from contextlib import contextmanager
 from typing import Annotated, Iterator
 
 import cv2
-from fastapi import APIRouter, Body, Depends, Query
+from fastapi import APIRouter, BackgroundTasks, Body, Depends, Query
 from fastapi.responses import Response
 
 from api_schemas import EmergencyStop, InstrumentStatus, LightSet, StageMove
@@ -121,12 +121,14 @@ def snapshot(
 
 @router.post("/reconnect", response_model=InstrumentStatus, summary="Reconnect lost stage and light controllers",
              responses=error_responses(401, 403, 409, 502, 504))
-def reconnect(_: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
+def reconnect(key: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
     """Open the link to every controller whose link was lost again, now, and repeat its handshake (a status read
     also tries, at most every few seconds; a job or command tries when it starts). 502 naming the devices still
     lost, with why; 409 while a job holds the hardware. Nothing moves: a controller that was restarted reports the
     stage unreferenced until it is homed (a Z-sweep homes it, with a warning)."""
     still_lost = svc.instrument.reconnect(DIRECT_OWNER, _direct_wait_s(svc.instrument))
+    svc.store.record(key.id, "instrument.reconnected", None,
+                     f"still lost: {', '.join(still_lost)}" if still_lost else "every device connected")
     if still_lost:
         raise ApiError(502, "; ".join(str(exc) for exc in still_lost.values()))
     return status_of(svc.instrument)
@@ -134,23 +136,29 @@ def reconnect(_: KeyRecord = Depends(operator), svc: Service = Depends(service))
 
 @router.post("/stop", response_model=InstrumentStatus, summary="Software stop (not a hard-wired emergency stop)",
              responses=error_responses(401, 403))
-async def stop(body: Annotated[EmergencyStop | None, Body()] = None, _: KeyRecord = Depends(operator),
-               svc: Service = Depends(service)) -> InstrumentStatus:
+async def stop(background: BackgroundTasks, body: Annotated[EmergencyStop | None, Body()] = None,
+               key: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
     """A **software** stop: stops the stage, switches the light off and aborts acquisition at once, also while a
     job runs (that job fails with the reason). Latches: hardware jobs stay queued and direct commands answer 503
     until `reset`. It runs on a thread of its own, never waiting for the worker threads other requests hold; it
     is no substitute for the machine's hard-wired emergency stop (IEC 60204-1, ISO 13850; docs/security.md)."""
+    reason = (body or EmergencyStop()).reason
+
     def stop_now() -> InstrumentStatus:
-        svc.instrument.emergency_stop((body or EmergencyStop()).reason)
+        svc.instrument.emergency_stop(reason)
         return status_of(svc.instrument)
+
+    # The audit line after the answer: the stop never waits for the database's write lock.
+    background.add_task(svc.store.record, key.id, "instrument.stopped", None, reason)
 
     return await asyncio.get_running_loop().run_in_executor(_STOP_THREAD, stop_now)
 
 
 @router.post("/reset", response_model=InstrumentStatus, summary="Release the emergency stop",
              responses=error_responses(401, 403))
-def reset(_: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
+def reset(key: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
     svc.instrument.reset()
+    svc.store.record(key.id, "instrument.reset")
     svc.queue.wake()
     return status_of(svc.instrument)
 

@@ -1,10 +1,10 @@
-"""Jobs: submit, list, get, cancel, follow (SSE), and their result files."""
+"""Jobs: submit, list, get, cancel, delete, follow (SSE), and their result files."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-from typing import Annotated, AsyncIterator
+from typing import Annotated, AsyncIterator, Callable
 
 from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
@@ -13,12 +13,13 @@ from pydantic import BaseModel
 from api_schemas import Job, JobPage, JobSpec, JobState, ResultFile, ResultList
 from api_schemas.common import error_responses
 from api_schemas.jobs import CaptureSettings, ProgramRef
-from service.deps import Service, operator, service, viewer
+from service import retention
+from service.deps import Service, admin, operator, service, viewer
 from service.errors import ApiError
 from service.files import safe_name
 from service.kinds import KINDS
 from service.limits import check_camera_settings
-from service.store import JobRecord, KeyRecord, utc
+from service.store import JobRecord, KeyRecord, StillActive, utc
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -59,7 +60,8 @@ def job_resource(job: JobRecord) -> Job:
         id=job.id, kind=job.kind, state=JobState(job.state), spec=job.spec, created_at=utc(job.created_at),
         started_at=utc(job.started_at), finished_at=utc(job.finished_at),
         progress=job.progress,
-        error=job.error, warnings=job.warnings, program=program, verdict=evaluation.get("verdict"),
+        error=job.error, warnings=job.warnings, submitted_by=job.submitted_by, program=program,
+        verdict=evaluation.get("verdict"),
         characteristics=evaluation.get("characteristics", []), url=base, events_url=f"{base}/events",
         results_url=f"{base}/results",
     )
@@ -85,7 +87,7 @@ def submit_job(svc: Service, spec: BaseModel, key: KeyRecord, idempotency_key: s
         digest = hashlib.sha256(json.dumps(spec.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
         idempotency = (key.id, idempotency_key, digest)
     job, created = svc.store.create_job(spec.kind, admitted.spec.model_dump(mode="json"), lane=admitted.lane,
-                                        program=admitted.program, idempotency=idempotency)
+                                        program=admitted.program, idempotency=idempotency, actor=key.id)
     if created:
         svc.queue.publish(job.id, "state")
         svc.queue.wake()
@@ -126,11 +128,16 @@ def list_jobs(
     svc: Service = Depends(service),
 ) -> JobPage:
     jobs, total = svc.store.list_jobs([s.value for s in state or ()], kind, limit, offset, program)
-    next_url = None
-    if offset + len(jobs) < total:
-        following = request.url.include_query_params(offset=offset + limit)
-        next_url = f"{following.path}?{following.query}"
-    return JobPage(items=[job_resource(j) for j in jobs], total=total, limit=limit, offset=offset, next=next_url)
+    return JobPage(items=[job_resource(j) for j in jobs], total=total, limit=limit, offset=offset,
+                   next=next_page(request, offset, limit, len(jobs), total))
+
+
+def next_page(request: Request, offset: int, limit: int, count: int, total: int) -> str | None:
+    """The URL of a listing's next page (this one's query with the next offset), or ``None`` after the last."""
+    if offset + count >= total:
+        return None
+    following = request.url.include_query_params(offset=offset + limit)
+    return f"{following.path}?{following.query}"
 
 
 @router.get("/{job_id}", response_model=Job, summary="One job", responses=error_responses(401, 404))
@@ -140,12 +147,35 @@ def get_job(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(
 
 @router.post("/{job_id}/cancel", status_code=202, response_model=Job, summary="Cancel a job",
              responses=error_responses(401, 403, 404, 409))
-def cancel(job_id: str, _: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> Job:
+def cancel(job_id: str, key: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> Job:
     """A queued job is cancelled at once; a running one stops at its next slice (its raw data is kept)."""
     job = job_or_404(svc, job_id)
     if JobState(job.state).finished:
         raise ApiError(409, f"job {job_id} has already {job.state}", field="job_id")
-    return job_resource(svc.queue.cancel(job_id))
+    job = svc.queue.cancel(job_id)
+    svc.store.record(key.id, "job.cancelled", job_id, "asked to stop while running" if job.state == "running" else
+                     "cancelled before it started")
+    return job_resource(job)
+
+
+@router.delete("/{job_id}", status_code=204, summary="Delete a finished job, its results and raw data",
+               responses=error_responses(401, 403, 404, 409))
+def delete_job(job_id: str, key: KeyRecord = Depends(admin), svc: Service = Depends(service)) -> Response:
+    """The record, result files, raw frames and saved evaluations go; the audit trail keeps a `job.deleted`
+    line. A queued or running job (cancel it first), or one a queued or running `reprocess` reads: 409."""
+    return deleted(retention.delete_job, svc, job_id, key, "job")
+
+
+def deleted(delete: Callable[..., int | None], svc: Service, ident: str, key: KeyRecord, what: str) -> Response:
+    """204 once ``delete`` (:func:`service.retention.delete_job` or ``delete_upload``) removed ``ident``; 404 if
+    there is none, 409 while a job needs it (the parameter ``{what}_id`` named)."""
+    try:
+        freed = delete(svc.store, svc.data, ident, key.id)
+    except StillActive as exc:
+        raise ApiError(409, str(exc), field=f"{what}_id") from None
+    if freed is None:
+        raise ApiError(404, f"no {what} {ident!r}", field=f"{what}_id")
+    return Response(status_code=204)
 
 
 def _sse(event: dict) -> str:

@@ -9,14 +9,16 @@ import shutil
 import time
 from pathlib import Path
 
-from fastapi import APIRouter, Depends, UploadFile
+from fastapi import APIRouter, Depends, Response, UploadFile
 
 from api_schemas import Upload
 from api_schemas.common import error_responses
-from service.deps import Service, operator, service, viewer
+from service import retention
+from service.deps import Service, admin, operator, service, viewer
 from service.errors import ApiError
 from service.files import write_json
 from service.stacks import HEIGHT_MAP_FORMATS, StackTooLarge, inspect_isolated
+from service.routers.jobs import deleted
 from service.store import KeyRecord, UploadRecord, new_id, utc
 
 router = APIRouter(prefix="/uploads", tags=["uploads"])
@@ -86,3 +88,11 @@ def get_upload(upload_id: str, _: KeyRecord = Depends(viewer), svc: Service = De
     if record is None:
         raise ApiError(404, f"no upload {upload_id!r}", field="upload_id")
     return _resource(record, svc)
+
+
+@router.delete("/{upload_id}", status_code=204, summary="Delete an upload",
+               responses=error_responses(401, 403, 404, 409))
+def delete_upload(upload_id: str, key: KeyRecord = Depends(admin), svc: Service = Depends(service)) -> Response:
+    """The record and the file go; the audit trail keeps an `upload.deleted` line. While a queued or running job
+    reads it: 409. Finished jobs that read it keep their results and name it still."""
+    return deleted(retention.delete_upload, svc, upload_id, key, "upload")
