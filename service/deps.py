@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fastapi import Depends, Request, Security
+from fastapi import Request, Security
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
 from drivers.instrument import Instrument
@@ -50,7 +50,9 @@ async def caller(
 
 
 def _role(role: str):
-    async def check(key: KeyRecord = Depends(caller)) -> KeyRecord:
+    # The role is the security requirement's scope: OpenAPI 3.1 lets an API-key or HTTP scheme list the roles an
+    # operation needs, so each operation's document names its role (tests/test_auth_matrix.py reads it there).
+    async def check(key: KeyRecord = Security(caller, scopes=[role])) -> KeyRecord:
         require_role(key, role)
         return key
 
