@@ -648,9 +648,7 @@ class _Db:
 
     def audit(self, actor: str, action: str, target: str | None, detail: str = "") -> None:
         """Append an audit line in this transaction; a key's label is looked up as it is now."""
-        key = self.row("key", id_=actor)
-        self.run("insert_audit", v_at=time.time(), v_actor=actor, v_actor_label=key["label"] if key else "",
-                 v_action=action, v_target=target, v_detail=detail)
+        self.run("insert_audit", v_at=time.time(), v_actor=actor, v_action=action, v_target=target, v_detail=detail)
 
     def check_unused(self, ident: str, what: str) -> None:
         """:class:`StillActive` if a queued or running job reads the ``job`` (reprocess) or ``upload`` ``ident``."""

@@ -207,7 +207,10 @@ def _revoke_key(dialect: sa.Dialect) -> sa.Executable:
 
 
 def _insert_audit(dialect: sa.Dialect) -> sa.Executable:
-    return audit.insert().values({c.name: _p(f"v_{c.name}") for c in audit.columns if c.name != "seq"})
+    # The key's label as it is now, looked up in the same statement: one statement less per audited change.
+    label = sa.select(api_keys.c.label).where(api_keys.c.id == _p("v_actor")).scalar_subquery()
+    return audit.insert().values({**{c: _p(f"v_{c}") for c in ("at", "actor", "action", "target", "detail")},
+                                  "actor_label": sa.func.coalesce(label, "")})
 
 
 def _audit(dialect: sa.Dialect, since: bool, actor: bool, action: bool, count: bool) -> sa.Executable:
