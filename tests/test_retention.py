@@ -5,6 +5,8 @@ files is swept at the next start; and a real server applying ``[retention]`` at 
 from __future__ import annotations
 
 import sqlite3
+import subprocess
+import sys
 import time
 
 import pytest
@@ -30,6 +32,11 @@ def _finished_job(store, data: DataDir, *, raw_bytes: int = 3000, result_bytes: 
     store.finish(job.id, "succeeded")
     time.sleep(0.02)  # successive finish times apart by far more than a float's resolution at 90 days (2e-7 s)
     return job.id, raw_bytes + result_bytes
+
+
+def _backdate(data_dir, job_id: str, days: float) -> None:
+    with sqlite3.connect(data_dir / "omm3d.sqlite") as db:
+        db.execute("UPDATE jobs SET finished_at = finished_at - ? WHERE id = ?", (days * retention.DAY_S, job_id))
 
 
 def _upload(store, data: DataDir, created_at: float, size: int = 700) -> str:
@@ -153,8 +160,7 @@ def test_the_service_applies_its_policy_at_start(tmp_path):
     old, _ = _finished_job(seeded, data, spec=spec)
     recent, _ = _finished_job(seeded, data, spec=spec)
     seeded.close()
-    with sqlite3.connect(data_dir / "omm3d.sqlite") as db:  # finished 31 days ago
-        db.execute("UPDATE jobs SET finished_at = finished_at - 31 * 86400 WHERE id = ?", (old,))
+    _backdate(data_dir, old, 31)
     server = ServerProcess(data_dir, config).start()
     try:
         with server.http() as admin:
@@ -168,3 +174,47 @@ def test_the_service_applies_its_policy_at_start(tmp_path):
                                "raw": [], "skipped": [], "freed_bytes": 0}
     finally:
         server.stop()
+
+
+def test_the_timer_applies_the_policy_again_at_each_interval(tmp_path):
+    store = Store(tmp_path)
+    data = DataDir(tmp_path)
+    first, _ = _finished_job(store, data)
+    _backdate(tmp_path, first, 2)
+    timer = retention.RetentionTimer(store, data, RetentionConfig(keep_days=1), interval_s=0.05)
+    timer.start()
+    try:
+        wait_for(lambda: store.job(first) is None, 10, "the run at start")
+        second, _ = _finished_job(store, data)
+        _backdate(tmp_path, second, 2)  # too old only after the first run
+        wait_for(lambda: store.job(second) is None, 10, "a later run")
+        assert not data.job(second).exists()
+    finally:
+        timer.stop()
+        store.close()
+
+
+def test_omm3d_retention_prints_what_it_would_delete_and_then_deletes_it(tmp_path):
+    config = tmp_path / "head.toml"
+    config.write_text("[retention]\nkeep_days = 30\n", encoding="utf-8")
+    store = Store(tmp_path / "data")
+    data = DataDir(tmp_path / "data")
+    old, size = _finished_job(store, data)
+    store.close()
+    _backdate(tmp_path / "data", old, 31)
+    command = [sys.executable, "-m", "service.cli", "retention", "--config", str(config), "--data-dir",
+               str(tmp_path / "data")]
+    dry = subprocess.run([*command, "--dry-run"], capture_output=True, text=True, timeout=120)
+    assert dry.returncode == 0, dry.stderr
+    assert dry.stdout.splitlines() == [f"would delete {old}",
+                                       f"would delete 1 jobs, 0 uploads, raw data of 0 jobs: {size / 2**20:.1f} MiB"]
+    assert data.job(old).is_dir()
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.splitlines()[0] == f"deleted {old}"
+    assert not data.job(old).exists()
+    store = Store(tmp_path / "data")
+    try:
+        lines = store.audit_trail(actor="cli")[0]
+        assert [(line.action, line.target) for line in lines] == [("retention.run", None), ("job.deleted", old)]
+    finally:
+        store.close()
