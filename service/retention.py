@@ -5,8 +5,8 @@ and files consistent.
 Order of a deletion: the record goes first, in one transaction with its audit line
 (:meth:`service.store.Store.delete_job`), then the files. A crash in between leaves files that no record names,
 never a record that names missing files; :func:`sweep_orphans` removes such files at the next start, before the
-service accepts uploads (an upload writes its files before its record, so a sweep later could take one in
-progress).
+service accepts uploads, and only those unchanged for an hour (an upload writes its files before its record, so a
+sweep could otherwise take one in progress, on storage shared with another instance).
 
 What refers to what: a ``reprocess`` job reads another job's raw data, a ``process`` job or a program run on an
 upload reads that upload. While such a job is queued or running, what it reads is not deleted (409 through the
@@ -31,6 +31,9 @@ from service.store import SYSTEM, StillActive, Store
 
 log = logging.getLogger(__name__)
 DAY_S = 86400.0
+ORPHAN_GRACE_S = 3600.0
+"""A directory without a record is swept only once it has not changed for this long: on storage that several
+instances share, another instance's upload may be under way (its files come before its record)."""
 
 
 def _size(path: Path) -> int:
@@ -125,13 +128,14 @@ def apply(store: Store, data: DataDir, policy: RetentionConfig, *, now: float | 
     return report
 
 
-def sweep_orphans(store: Store, data: DataDir) -> list[str]:
+def sweep_orphans(store: Store, data: DataDir, *, grace_s: float = ORPHAN_GRACE_S) -> list[str]:
     """At start, before serving: delete the job and upload directories that no record names (a deletion cut off
-    between its commit and its files, or an upload cut off before its record). Returns their paths."""
-    swept = []
+    between its commit and its files, or an upload cut off before its record) and that have not changed for
+    ``grace_s``. Returns their paths."""
+    swept, settled = [], time.time() - grace_s
     for parent, exists in ((data.root / "jobs", store.job), (data.root / "uploads", store.upload)):
         for path in sorted(parent.iterdir()):
-            if path.is_dir() and exists(path.name) is None:
+            if path.is_dir() and path.stat().st_mtime < settled and exists(path.name) is None:
                 shutil.rmtree(path, ignore_errors=True)
                 swept.append(str(path))
     if swept:

@@ -4,6 +4,7 @@ files is swept at the next start; and a real server applying ``[retention]`` at 
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import subprocess
 import sys
@@ -139,8 +140,14 @@ def test_a_deletion_cut_off_before_its_files_is_swept_at_the_next_start(store, t
     upload_dir = data.upload("u_0123456789ab")  # an upload cut off before its record
     upload_dir.mkdir()
     (upload_dir / ".stack.part").write_bytes(b"II*\0")
+    settled = time.time() - retention.ORPHAN_GRACE_S - 1
+    for path in (data.job(deleted), data.job(kept), upload_dir):
+        os.utime(path, (settled, settled))
+    receiving = data.upload("u_ba9876543210")  # another instance's upload under way on shared storage
+    receiving.mkdir()
     assert retention.sweep_orphans(store, data) == [str(data.job(deleted)), str(upload_dir)]
-    assert not data.job(deleted).exists() and not upload_dir.exists() and data.job(kept).is_dir()
+    assert not data.job(deleted).exists() and not upload_dir.exists()
+    assert data.job(kept).is_dir() and receiving.is_dir()
 
 
 def test_the_policy_is_checked_in_the_configuration(tmp_path):
