@@ -45,7 +45,7 @@ POLL_S = 0.1
 """How often the service looks at a waiting job's cancellation (the cancel then needs one worker check)."""
 CANCEL_CHECK_S = 0.1
 """Shortest interval between two looks of a worker's task at the job's cancellation (one scheduler round trip)."""
-CANCEL_GRACE_S = 0.8
+CANCEL_GRACE_S = 0.5
 """How long a cancelled task may take to reach its next check before it is released (the job ends within 1 s)."""
 LOST_SCHEDULER_S = 30.0
 """How long the service waits for a lost scheduler connection to come back before the step fails."""

@@ -14,6 +14,9 @@ from pathlib import Path
 from tests.test_api_support import REPO, free_port
 
 DASK = str(Path(sys.executable).with_name("dask"))
+WORKER_ENV = {"DASK_CONFIG": str(REPO / "deploy" / "dask")}
+"""The Dask configuration deploy/compose.yaml gives the cluster: deploy/dask/omm3d.yaml (the worker processes
+without Dask's MALLOC_TRIM_THRESHOLD_, which made the processing ~5x slower)."""
 
 
 class Job:
@@ -55,7 +58,7 @@ class Cluster:
         from distributed import Client
 
         self.log_dir = log_dir
-        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **WORKER_ENV, **(env or {})}
         port = free_port()
         self.address = f"tcp://127.0.0.1:{port}"
         self.procs = [self._spawn("scheduler", "scheduler", "--host", "127.0.0.1", "--port", str(port),
