@@ -1,7 +1,7 @@
 """The audit trail, key expiry and the delete routes through a real server (tests/test_api_support.py): one line
 per action with its actor, the admin-only routes, an expired key refused and counted by the throttle, a deleted
-job's or upload's files gone. The store's side on both backends is in tests/test_store.py and
-tests/test_retention.py."""
+job's or upload's files gone; a server on PostgreSQL too. The store's side on both backends is in
+tests/test_store.py and tests/test_retention.py."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from service.limits import DEFAULT_MAX_AUTH_FAILURES
+from tests.postgres_support import postgres  # noqa: F401 (the session's server, a fixture)
 from tests.test_api_programs import STEP_TOML
 from tests.test_api_support import ServerProcess, wait_for, write_config
 
@@ -191,3 +192,26 @@ def test_deleting_an_upload_frees_its_file(server, admin, operator):
     [line] = _trail(admin, action="upload.deleted", limit=1)["items"]
     assert (line["target"], line["detail"]) == (upload_id, "stack.npy")
 
+
+
+def test_a_server_on_postgresql_keeps_the_same_trail_and_deletes_the_same_way(postgres, tmp_path):  # noqa: F811
+    url = postgres.database()
+    config = write_config(tmp_path / "head.toml", "step", 30.0)
+    config.write_text(config.read_text() + f'[jobstore]\nurl = "{url}"\n', encoding="utf-8")
+    srv = ServerProcess(tmp_path / "data", config).start()
+    try:
+        with srv.http() as admin:
+            admin_id = admin.get("/api/v1/keys/me").json()["id"]
+            job = _finished(admin, admin.post("/api/v1/jobs", json=QUICK_SWEEP).json()["id"])
+            assert job["state"] == "succeeded" and job["submitted_by"] == admin_id
+            assert (srv.data_dir / "jobs" / job["id"] / "raw").is_dir()
+            assert admin.delete(f"/api/v1/jobs/{job['id']}").status_code == 204
+            assert not (srv.data_dir / "jobs" / job["id"]).exists()
+            lines = _trail(admin, actor=admin_id)["items"]
+            assert [(line["action"], line["target"]) for line in lines] == [
+                ("job.deleted", job["id"]), ("job.submitted", job["id"])]
+            instance = admin.get("/api/v1/keys/me").json()["label"]
+            assert instance.startswith("startup ") and {line["actor_label"] for line in lines} == {instance}
+    finally:
+        srv.stop()
+        postgres.drop(url)
