@@ -67,7 +67,16 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
                             h11_max_incomplete_event_size=max_header_bytes, backlog=BACKLOG,
                             http=guarded_protocol(max_connections=limit, header_timeout_s=header_timeout_s))
     RateLimitedLog().install("uvicorn", "uvicorn.error", "uvicorn.access")  # after uvicorn.Config set up logging
+    logging.getLogger("uvicorn.access").addFilter(path_only)
     uvicorn.Server(config).run()
+
+
+def path_only(record: logging.LogRecord) -> bool:
+    """Drop the query string from an access-log record: a client may put a key or a token there (``?api_key=``),
+    and the log is kept. uvicorn logs the client address, method, path with query, HTTP version and status."""
+    if isinstance(record.args, tuple):
+        record.args = tuple(arg.partition("?")[0] if isinstance(arg, str) else arg for arg in record.args)
+    return True
 
 
 def default_allowed_hosts(host: str) -> list[str]:

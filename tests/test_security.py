@@ -11,15 +11,19 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import socket
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
 import httpx
 import pytest
 
+from service.auth import create_key
 from service.limits import DEFAULT_AUTH_WINDOW_S, DEFAULT_MAX_AUTH_FAILURES, DEFAULT_MAX_JSON_BYTES
-from tests.test_api_support import ServerProcess, write_config
+from tests.test_api_support import ServerProcess, free_port, wait_for, write_config
 
 MAX_UPLOAD_BYTES = 64 << 20
 RSS_BOUND_BYTES = 100 << 20  # the brief's bound; the body is 4x that (JSON) or 0.6x the upload limit
@@ -267,3 +271,38 @@ def test_options_and_wrong_methods_get_the_paths_own_allow(server):
             nothing = http.request(method, "/api/v1/nothing-here")
             assert (nothing.status_code, nothing.json()["detail"], "allow" in nothing.headers) == (404, "Not Found", False)
         assert httpx.options(f"{server.url}/api/v1/jobs").status_code == 401  # the key first, as for every method
+
+
+def test_the_access_log_records_paths_without_query_strings_and_serve_can_print_no_key(tmp_path):
+    # `omm3d serve --no-startup-key` as a kept log would see it (the CLI's default log level writes the access log);
+    # the key comes from `omm3d keys create`'s function instead.
+    data_dir = tmp_path / "data"
+    key, _ = create_key(data_dir, "viewer", "access-log test")
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from service.cli import main; sys.exit(main(sys.argv[1:]))", "serve",
+         "--config", str(write_config(tmp_path / "head.toml")), "--port", str(port), "--data-dir", str(data_dir),
+         "--no-startup-key"],
+        cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        url = f"http://127.0.0.1:{port}"
+        wait_for(lambda: _answers(url), 90, "the server to answer")
+        assert httpx.get(f"{url}/api/v1/jobs?api_key=SECRET-IN-QUERY&limit=5", headers={"X-API-Key": key},
+                         timeout=30).status_code == 200
+        assert httpx.get(f"{url}/api/v1/health?token=SECRET-IN-QUERY", timeout=30).status_code == 200
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        output = proc.communicate(timeout=30)[0]
+    assert "admin API key" not in output and f"serving 'test head' at {url}" in output
+    assert "SECRET-IN-QUERY" not in output and "?" not in "".join(
+        line for line in output.splitlines() if '"GET ' in line)
+    assert re.search(r'127\.0\.0\.1:\d+ - "GET /api/v1/jobs HTTP/1\.1" 200', output), output
+    assert re.search(r'127\.0\.0\.1:\d+ - "GET /api/v1/health HTTP/1\.1" 200', output), output
+
+
+def _answers(url: str) -> bool:
+    try:
+        return httpx.get(f"{url}/api/v1/health", timeout=2).status_code == 200
+    except httpx.TransportError:
+        return False
