@@ -7,6 +7,7 @@ Run: ``.venv/bin/python bench/bench_superres.py``; writes the "Super-resolution"
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import statistics
@@ -14,6 +15,7 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from unittest import mock
 
 import cv2
 import numpy as np
@@ -30,6 +32,7 @@ from superres_data import make_burst, sources  # noqa: E402
 from drivers.sim import MicroscopeOptics, SensorModel, Vibration, render_focus_stack, surfaces  # noqa: E402
 from drivers.sim.mla import MlaOptics  # noqa: E402
 from processing.lightfield import MlaGeometry, calibrate_grid, correct_frame, depth_from_light_field  # noqa: E402
+from processing.superres import classical  # noqa: E402
 from processing.superres import map_super_resolve, network_super_resolve, register, super_resolve  # noqa: E402
 from processing.superres.network import WEIGHTS_PATH  # noqa: E402
 
@@ -114,10 +117,19 @@ def speed_rows(have_net: bool, repeat: int) -> list[str]:
     hr = cv2.resize(hr, (2048 + 64, 2048 + 64), interpolation=cv2.INTER_CUBIC)
     frames, _ = make_burst(hr, vibration_shifts(7), 4, 0.3, np.random.default_rng(7))
     frames = frames[:, :512, :512]
+    def torch_operations():
+        """The same solve through torch's operations (the CUDA path; the CPU code before issue 16)."""
+        with mock.patch.object(classical, "_SeparableOperator",
+                               functools.partial(classical._SeparableOperator, jit=False)):
+            return super_resolve(frames, 4, method="classical")
+
+    map_super_resolve(frames[:, :64, :64], np.zeros((4, 2)), 4)  # the compiled kernels: load (or build) the cache
     cases = [("bicubic (frame 0, cv2)", lambda: super_resolve(frames, 4, method="bicubic"), max(repeat, 5)),
              ("registration only", lambda: register(frames), repeat),
              ("classical (registration + MAP at x4, 20 L-BFGS iterations)",
               lambda: super_resolve(frames, 4, method="classical"), repeat),
+             ("classical, the same solve in torch's operations (CUDA path; the CPU code before issue 16)",
+              torch_operations, repeat),
              ("classical, MAP solved at x2 + bicubic (`solve_scale=2`, incl. registration)",
               lambda: map_super_resolve(frames, register(frames), 4, solve_scale=2), repeat)]
     if have_net:

@@ -17,7 +17,7 @@ import torch
 
 from drivers.sim import render_focus_stack, surfaces
 from processing.superres import RegistrationError, degrade, map_super_resolve, register, shift_and_add, super_resolve
-from processing.superres.classical import _SeparableOperator
+from processing.superres.classical import _EPS, _btv_add, _btv_torch, _SeparableOperator
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from superres_data import load_gray, make_burst, texture  # noqa: E402
@@ -72,15 +72,19 @@ def test_forward_model_half_pixel_shift_at_x2_is_one_output_pixel(test_seed):
     assert np.abs(lr - ref).max() < 1e-5  # as above: float32 rounding of values in [0, 1]
 
 
+@pytest.mark.parametrize("jit", [True, False], ids=["compiled", "torch"])
 @pytest.mark.parametrize(("scale", "psf_sigma_px"), [(2, 0.3), (2, 0.6), (3, 0.3), (3, 0.6), (4, 0.3), (4, 0.0)])
-def test_solver_operator_is_the_forward_model_and_its_adjoint(scale, psf_sigma_px, test_seed, record_property):
-    """The classical solver's spatial kernels reproduce the Fourier forward model; its adjoint is the transpose."""
+def test_solver_operator_is_the_forward_model_and_its_adjoint(scale, psf_sigma_px, jit, test_seed, record_property):
+    """The classical solver's spatial kernels reproduce the Fourier forward model; its adjoint is the transpose.
+
+    Both implementations: the compiled CPU kernels and torch's operations (the CUDA path, here on the CPU).
+    """
     # At seed 0 these offsets give row kernels whose length is not a multiple of the scale at (2, 0.6), (3, *).
     rng = np.random.default_rng(2 + test_seed)
     shifts = rng.uniform(-1.5, 1.5, (3, 2))
     shifts[0] = 0.0
     rows, cols = 24, 36
-    op = _SeparableOperator(shifts, scale, psf_sigma_px, rows, cols, torch.device("cpu"))
+    op = _SeparableOperator(shifts, scale, psf_sigma_px, rows, cols, torch.device("cpu"), jit=jit)
     m = op.margin
     hr = texture(2 + test_seed, 320)[:(rows + 2 * m) * scale, :(cols + 2 * m) * scale]
     ref = degrade(hr, shifts, scale, psf_sigma_px, margin_px=m)
@@ -96,6 +100,33 @@ def test_solver_operator_is_the_forward_model_and_its_adjoint(scale, psf_sigma_p
     # of ~1e-14); a wrong transpose (a flipped or shifted kernel) differs by the sum's own size.
     assert float((op.forward(x) * r).sum()) == pytest.approx(float((x * op.adjoint(r)).sum()), rel=1e-9)
 
+
+
+def test_solver_prior_compiled_matches_torch_and_its_gradient(test_seed, record_property):
+    """The bilateral-TV prior's compiled kernel: value and gradient as torch's form; the gradient is the value's."""
+    rng = np.random.default_rng(30 + test_seed)
+    x = texture(30 + test_seed, 96)[:61, :83].astype(np.float64)  # odd sides: borders of every offset
+    x += rng.normal(0.0, 0.01, x.shape)  # differences near eps too, where Charbonnier bends
+    drs, dcs = (a.ravel() for a in np.mgrid[-2:3, -2:3])
+    drs, dcs = (np.delete(a, 12) for a in (drs, dcs))
+    weights = 0.05 * 0.7 ** (np.abs(drs) + np.abs(dcs)) / x.size
+    grad = np.zeros_like(x)
+    value = _btv_add(x, drs, dcs, weights, _EPS, grad)
+    ref_grad = torch.zeros(x.shape, dtype=torch.float64)
+    ref = float(_btv_torch(torch.from_numpy(x), drs, dcs, weights, ref_grad, torch.empty(2, x.size,
+                                                                                          dtype=torch.float64)))
+    record_property("prior_rel_err", abs(value - ref) / ref)
+    # float64 throughout except the kernel's float32 weights and eps^2 (relative rounding 6e-8): a missed border
+    # pair or a wrong weight changes the value by >= 1e-3 of itself.
+    assert value == pytest.approx(ref, rel=1e-6)
+    assert np.abs(grad - ref_grad.numpy()).max() < 1e-6 * np.abs(grad).max()
+    # Central difference along a random direction: measured 0.6-1.1e-7 relative at seeds 30-32 (truncation, h^2:
+    # 0.7-0.9e-5 at h = 1e-5); a gradient that missed a border pair or the value's half is off by >= 1e-3.
+    direction = rng.normal(size=x.shape)
+    h = 1e-6
+    plus = _btv_add(x + h * direction, drs, dcs, weights, _EPS, np.zeros_like(x))
+    minus = _btv_add(x - h * direction, drs, dcs, weights, _EPS, np.zeros_like(x))
+    assert (plus - minus) / (2 * h) == pytest.approx(float((grad * direction).sum()), rel=1e-5)
 
 def test_forward_model_rejects_bad_input():
     with pytest.raises(ValueError, match="multiple of scale"):

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
+import numba
 import numpy as np
 import torch
 
@@ -11,6 +14,12 @@ from .forward import axis_kernels
 
 # Charbonnier smoothing of |.|: a differentiable L1 that L-BFGS can minimise; far below the noise of 8-bit frames.
 _EPS = 1e-3
+
+# The CPU kernels of the solver: one pass over the grid each instead of torch's one pass per elementwise operation
+# (the prior was ~84 passes over the 17 MB x4 grid per evaluation). fastmath lets LLVM vectorise the sums and the
+# square roots; error_model="numpy" drops the zero-division checks that would stop it; the cache keeps the ~10 s of
+# compilation to the first call after an install.
+_JIT = dict(parallel=True, fastmath=True, cache=True, error_model="numpy")
 
 
 def shift_and_add(frames, shifts_px, scale: int) -> np.ndarray:
@@ -43,6 +52,33 @@ def shift_and_add(frames, shifts_px, scale: int) -> np.ndarray:
     scale = check_scale(scale)
     shifts = check_shifts(shifts_px, len(stack))
     return _shift_and_add(stack, shifts, scale)
+
+
+def _robust_and_slope(r: torch.Tensor, root: torch.Tensor, eps2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Charbonnier value summed, and its derivative (written over ``r``); ``root`` is scratch space."""
+    torch.addcmul(eps2, r, r, out=root).sqrt_()  # twice as fast as torch.hypot on CPU
+    value = root.sum() - _EPS * r.numel()
+    return value, r.div_(root)
+
+
+def _btv_torch(x: torch.Tensor, drs: np.ndarray, dcs: np.ndarray, weights: np.ndarray, grad: torch.Tensor,
+               scratch: torch.Tensor) -> torch.Tensor:
+    """:func:`_btv_add` in torch's operations (CUDA): per offset pair, differences over the grid's interior."""
+    rows_hr, cols_hr = x.shape
+    eps2 = torch.tensor(_EPS**2, device=x.device)
+    prior = x.new_zeros(())
+    half = drs.size // 2  # the pairs (dr, dc) > (0, 0), each once
+    for dr, dc, w in zip(drs[half:].tolist(), dcs[half:].tolist(), weights[half:].tolist()):
+        # Not a periodic roll: no pair wraps across the border.
+        near = (slice(dr, rows_hr), slice(max(dc, 0), cols_hr + min(dc, 0)))
+        far = (slice(0, rows_hr - dr), slice(max(-dc, 0), cols_hr + min(-dc, 0)))
+        shape = (rows_hr - dr, cols_hr - abs(dc))
+        diff, root = (buf[:shape[0] * shape[1]].view(shape) for buf in scratch)
+        value, slope = _robust_and_slope(torch.sub(x[near], x[far], out=diff), root, eps2)
+        prior = prior + w * value
+        grad[near].add_(slope, alpha=w)
+        grad[far].sub_(slope, alpha=w)
+    return prior
 
 
 def _shift_and_add(stack: np.ndarray, shifts: np.ndarray, scale: int) -> np.ndarray:
@@ -155,45 +191,32 @@ def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.
     x = torch.from_numpy(x0).to(dev)
     # Observations in the (row, frame, column) layout of the operator's output.
     y_t = torch.from_numpy(np.ascontiguousarray(y.transpose(1, 0, 2))).to(dev)
-    offsets = [(dr, dc) for dr in range(0, btv_radius + 1) for dc in range(-btv_radius, btv_radius + 1)
-               if dr > 0 or dc > 0]
+    # All (2P + 1)^2 - 1 neighbour offsets in row-major order: the first half are the negatives of the second.
+    drs, dcs = (a.ravel() for a in np.mgrid[-btv_radius:btv_radius + 1, -btv_radius:btv_radius + 1])
+    drs, dcs = (np.delete(a, a.size // 2) for a in (drs, dcs))
+    weights = lambda_btv * alpha ** (np.abs(drs) + np.abs(dcs)) / float(x.numel())
     n_obs = float(k * rows * cols)
-    n_out = float(x.numel())
     eps2 = torch.tensor(_EPS**2, device=dev)
-
-    def robust_and_slope(r: torch.Tensor, root: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Charbonnier value summed, and its derivative (written over ``r``); ``root`` is scratch space."""
-        torch.addcmul(eps2, r, r, out=root).sqrt_()  # twice as fast as torch.hypot on CPU
-        value = root.sum() - _EPS * r.numel()
-        return value, r.div_(root)
-
-    rows_hr, cols_hr = x.shape
-    # Scratch space for the prior's differences, reused over offsets and evaluations rather than allocating two
-    # output-sized arrays per offset.
-    scratch = x.new_empty((2, rows_hr * cols_hr))
+    # Scratch space for the torch prior's differences, reused over offsets and evaluations rather than allocating
+    # two output-sized arrays per offset.
+    scratch = None if op.jit else x.new_empty((2, x.numel()))
     r_root = y_t.new_empty(y_t.shape)
+    # The compiled kernels follow torch's thread setting (numba's own default is every core).
+    numba.set_num_threads(min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
 
     # Value and gradient by hand: autograd would keep every temporary of the output grid alive, several times
     # the memory and twice the time at x4.
     def objective(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         r = op.forward(x) - y_t
         if data_norm == "l1":
-            data, slope = robust_and_slope(r, r_root)
+            data, slope = _robust_and_slope(r, r_root, eps2)
         else:
             data, slope = 0.5 * (r * r).sum() / _EPS, r / _EPS
         grad = op.adjoint(slope.div_(n_obs))  # scaled on the input grid: fewer pixels than the output's
-        prior = x.new_zeros(())
-        # Differences over the grid's interior, not a periodic roll: no pair wraps across the border.
-        for dr, dc in offsets:
-            w = lambda_btv * alpha ** (abs(dr) + abs(dc)) / n_out
-            near = (slice(dr, rows_hr), slice(max(dc, 0), cols_hr + min(dc, 0)))
-            far = (slice(0, rows_hr - dr), slice(max(-dc, 0), cols_hr + min(-dc, 0)))
-            shape = (rows_hr - dr, cols_hr - abs(dc))
-            diff, root = (buf[:shape[0] * shape[1]].view(shape) for buf in scratch)
-            value, slope = robust_and_slope(torch.sub(x[near], x[far], out=diff), root)
-            prior = prior + w * value
-            grad[near].add_(slope, alpha=w)
-            grad[far].sub_(slope, alpha=w)
+        if op.jit:
+            prior = _btv_add(x.detach().numpy(), drs, dcs, weights, _EPS, grad.numpy())
+        else:
+            prior = _btv_torch(x.detach(), drs, dcs, weights, grad, scratch)
         return data / n_obs + prior, grad
 
     if n_iter:
@@ -224,8 +247,11 @@ class _SeparableOperator:
     """
 
     def __init__(self, shifts: np.ndarray, scale: int, psf_sigma_px: float, rows: int, cols: int,
-                 dev: torch.device) -> None:
+                 dev: torch.device, jit: bool | None = None) -> None:
         self.scale, self.rows, self.cols = scale, rows, cols
+        # The compiled kernels on the CPU; torch's operations elsewhere (CUDA), and on the CPU when asked for, which
+        # is how the tests hold the two against each other.
+        self.jit = dev.type == "cpu" if jit is None else jit
         (ty0, wy), (tx0, wx) = (axis_kernels(scale, shifts[:, i], psf_sigma_px) for i in (1, 0))
         # Row taps padded to whole blocks of `scale`: the adjoint adds them block by block.
         wy = np.pad(wy, ((0, 0), (0, -wy.shape[1] % scale)))
@@ -239,6 +265,9 @@ class _SeparableOperator:
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(rows, K, cols) predicted frames of the (rows_hr, cols_hr) grid ``x``."""
         s, rows, cols = self.scale, self.rows, self.cols
+        if self.jit:
+            return torch.from_numpy(_forward_cpu(x.detach().contiguous().numpy(), self.wy.numpy(), self.wx.numpy(),
+                                                 self.y0, self.x0, s, rows, cols))
         (k, ly), lx = self.wy.shape, self.wx.shape[1]
         cols_hr = x.shape[1]
         x = x.contiguous()
@@ -254,6 +283,9 @@ class _SeparableOperator:
         s, rows, cols = self.scale, self.rows, self.cols
         (k, ly), lx = self.wy.shape, self.wx.shape[1]
         rows_hr, cols_hr = (rows + 2 * self.margin) * s, (cols + 2 * self.margin) * s
+        if self.jit:
+            return torch.from_numpy(_adjoint_cpu(r.contiguous().numpy(), self.wy.numpy(), self.wx.numpy(), self.y0,
+                                                 self.x0, s, rows_hr, cols_hr))
         by_rows = r.new_zeros((rows, k, cols_hr))
         for t in range(lx):
             by_rows[:, :, self.x0 + t:self.x0 + t + s * (cols - 1) + 1:s].addcmul_(self.wx[:, t, None], r)
@@ -263,3 +295,84 @@ class _SeparableOperator:
         for q in range(0, ly, s):
             out[self.y0 + q:self.y0 + q + s * rows].view(rows, s, cols_hr).add_(taps[:, q:q + s])
         return out
+
+
+@numba.njit(**_JIT)
+def _btv_add(x, drs, dcs, weights, eps, grad):  # pragma: no cover (compiled)
+    """Bilateral-TV value, its gradient added to ``grad`` in place.
+
+    Written as a gather, so rows run in parallel without races: each pixel sums over all its neighbours ``n``
+    ``w_n * phi(x[p] - x[n])`` (phi = d/sqrt(d^2 + eps^2), odd), which is the gradient of
+    ``sum over pairs w * (sqrt(d^2 + eps^2) - eps)``; the value counts each pair twice, hence the half.
+    """
+    rows, cols = x.shape
+    eps2 = np.float32(eps * eps)
+    per_row = np.zeros(rows)
+    for i in numba.prange(rows):
+        xi, gi = x[i], grad[i]
+        value = 0.0
+        for o in range(drs.size):
+            near = i + drs[o]
+            if near < 0 or near >= rows:
+                continue
+            # Slices instead of j + dc: an index that may be negative gets numba's wrap-around test, which stops
+            # the vectorisation.
+            j0, j1 = max(0, -dcs[o]), min(cols, cols - dcs[o])
+            a, b, g = xi[j0:j1], x[near, j0 + dcs[o]:j1 + dcs[o]], gi[j0:j1]
+            w = np.float32(weights[o])
+            roots = np.float32(0.0)
+            for j in range(j1 - j0):
+                d = a[j] - b[j]
+                root = math.sqrt(d * d + eps2)
+                roots += root
+                g[j] += w * d / root
+            value += weights[o] * (roots - eps * (j1 - j0))
+        per_row[i] = value
+    return 0.5 * per_row.sum()
+
+
+@numba.njit(**_JIT)
+def _forward_cpu(x, wy, wx, y0, x0, s, rows, cols):  # pragma: no cover (compiled)
+    """:meth:`_SeparableOperator.forward`, one output row of every frame per parallel task."""
+    k, ly = wy.shape
+    lx = wx.shape[1]
+    out = np.empty((rows, k, cols), x.dtype)
+    for i in numba.prange(rows):
+        by_rows = np.empty(x.shape[1], x.dtype)
+        for f in range(k):
+            by_rows[:] = 0.0
+            for t in range(ly):
+                w, src = wy[f, t], x[y0 + i * s + t]
+                for c in range(by_rows.size):
+                    by_rows[c] += w * src[c]
+            for j in range(cols):
+                window = by_rows[x0 + j * s:x0 + j * s + lx]
+                value = 0.0
+                for u in range(lx):
+                    value += wx[f, u] * window[u]
+                out[i, f, j] = value
+    return out
+
+
+@numba.njit(**_JIT)
+def _adjoint_cpu(r, wy, wx, y0, x0, s, rows_hr, cols_hr):  # pragma: no cover (compiled)
+    """:meth:`_SeparableOperator.adjoint`: the column taps scattered per input row, then each output row gathers
+    the ``ly / s`` input rows whose row taps reach it (no two tasks write one row)."""
+    rows, k, cols = r.shape
+    ly, lx = wy.shape[1], wx.shape[1]
+    by_rows = np.zeros((rows, k, cols_hr), r.dtype)
+    for i in numba.prange(rows):
+        for f in range(k):
+            for j in range(cols):
+                window, value = by_rows[i, f, x0 + j * s:x0 + j * s + lx], r[i, f, j]
+                for u in range(lx):
+                    window[u] += wx[f, u] * value
+    out = np.zeros((rows_hr, cols_hr), r.dtype)
+    for row in numba.prange(rows_hr):
+        t_rel, dst = row - y0, out[row]
+        for i in range(max(0, (t_rel - ly) // s + 1), min(rows - 1, t_rel // s) + 1):
+            for f in range(k):
+                w, src = wy[f, t_rel - i * s], by_rows[i, f]
+                for c in range(cols_hr):
+                    dst[c] += w * src[c]
+    return out
