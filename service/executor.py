@@ -181,26 +181,18 @@ class DaskExecutor:
     def _result(self, client, future, context: "JobContext", cancel) -> Any:
         from distributed import KilledWorker
 
+        # Waited for here, not with future.result(timeout=...): under load that timeout can end in distributed's
+        # sync() with neither result nor error (a CancelledError it does not catch), an UnboundLocalError.
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
         lost_since: float | None = None
-        while True:
-            try:
-                return future.result(timeout=POLL_S)
-            except TimeoutError:
-                pass
-            except KilledWorker as exc:
-                raise ExecutorError(f"the Dask workers running it died (the scheduler gave up after its allowed "
-                                    f"failures: {exc})") from None
-            except Exception as exc:
-                if future.status in ("cancelled", "lost"):  # the scheduler forgot it (connection lost)
-                    raise ExecutorError(f"the Dask scheduler at {self.address} lost the task: {exc}") from None
-                raise
+        while not done.wait(POLL_S):
             if context.cancelled():
                 cancel.set()
-                try:
-                    return future.result(timeout=CANCEL_GRACE_S)
-                except TimeoutError:
-                    future.cancel()
-                    raise JobCancelled("cancelled while processing") from None
+                if done.wait(CANCEL_GRACE_S):
+                    break
+                future.cancel()
+                raise JobCancelled("cancelled while processing")
             if client.status == "running":
                 lost_since = None
             elif lost_since is None:
@@ -209,6 +201,13 @@ class DaskExecutor:
                 future.cancel()
                 raise ExecutorError(f"the connection to the Dask scheduler at {self.address} was lost for "
                                     f"{LOST_SCHEDULER_S:g} s")
+        if future.status in ("cancelled", "lost"):  # the scheduler forgot it (connection lost)
+            raise ExecutorError(f"the Dask scheduler at {self.address} lost the task")
+        try:
+            return future.result()
+        except KilledWorker as exc:
+            raise ExecutorError(f"the Dask workers running it died (the scheduler gave up after its allowed "
+                                f"failures: {exc})") from None
 
     def close(self) -> None:
         with self._lock:
