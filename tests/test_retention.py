@@ -171,10 +171,12 @@ def test_the_service_applies_its_policy_at_start(tmp_path):
     server = ServerProcess(data_dir, config).start()
     try:
         with server.http() as admin:
-            wait_for(lambda: admin.get(f"/api/v1/jobs/{old}").status_code == 404, 30, "the start-up retention run")
-            assert admin.get(f"/api/v1/jobs/{recent}").status_code == 200
-            assert not data.job(old).exists() and data.job(recent).is_dir()
-            [line] = admin.get("/api/v1/audit", params={"action": "retention.run"}).json()["items"]
+            # The record goes first, the files after it: wait for both.
+            wait_for(lambda: admin.get(f"/api/v1/jobs/{old}").status_code == 404 and not data.job(old).exists(), 30,
+                     "the start-up retention run")
+            assert admin.get(f"/api/v1/jobs/{recent}").status_code == 200 and data.job(recent).is_dir()
+            [line] = wait_for(lambda: admin.get("/api/v1/audit", params={"action": "retention.run"}).json()["items"],
+                              10, "the run's audit line, written after its deletions")
             assert line["actor"] == "system" and line["detail"].startswith("1 jobs, 0 uploads")
             preview = admin.get("/api/v1/retention").json()
             assert preview == {"dry_run": True, "keep_days": 30.0, "keep_raw_days": None, "jobs": [], "uploads": [],
@@ -194,8 +196,8 @@ def test_the_timer_applies_the_policy_again_at_each_interval(tmp_path):
         wait_for(lambda: store.job(first) is None, 10, "the run at start")
         second, _ = _finished_job(store, data)
         _backdate(tmp_path, second, 2)  # too old only after the first run
-        wait_for(lambda: store.job(second) is None, 10, "a later run")
-        assert not data.job(second).exists()
+        # The record goes first, the files after it: wait for both.
+        wait_for(lambda: store.job(second) is None and not data.job(second).exists(), 10, "a later run")
     finally:
         timer.stop()
         store.close()
