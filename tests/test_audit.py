@@ -65,6 +65,8 @@ def test_each_action_leaves_one_audit_line_naming_who_and_what(server, admin, op
     start = _trail(admin)["items"][0]["seq"]  # the startup key's lines come before
     # A latched stop keeps a hardware job queued, so it can be cancelled before it starts.
     assert operator.post("/api/v1/instrument/stop", json={"reason": "door open"}).status_code == 200
+    # The stop's line is written after its answer (it never waits for the database): in order once it is there.
+    wait_for(lambda: _trail(admin, action="instrument.stopped")["total"] == 1, 10, "the stop's audit line")
     submitted = operator.post("/api/v1/jobs", json=QUICK_SWEEP)
     assert submitted.status_code == 202
     job = submitted.json()
