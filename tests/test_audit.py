@@ -135,7 +135,8 @@ def test_the_trail_can_only_be_read_and_only_by_an_admin(server, admin, operator
 
 
 def test_an_expired_key_is_refused_naming_when_and_counts_as_a_failed_authentication(server, admin):
-    # 2e-5 days = 1.7 s: long enough for one accepted request on a loaded 2-core machine, short enough to wait.
+    # 2e-5 days = 1.7 s, a short wait (that a key is accepted before its expiry: tests/test_store.py, where the
+    # clock is set instead of raced against on a loaded machine).
     record = _key(admin, "viewer", "short-lived", expires_in_days=2e-5)
     expires_at = datetime.fromisoformat(record["expires_at"])
     created_at = datetime.fromisoformat(record["created_at"])
