@@ -119,6 +119,8 @@ class DaskExecutor:
         from distributed import Client
 
         with self._lock:
+            if self._client is not None and self._client.status in ("closing", "closed"):
+                self._client = None  # it gave up on a lost scheduler: connect anew
             if self._client is None:
                 try:
                     client = Client(self.address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)

@@ -230,3 +230,10 @@ def test_a_gpu_step_waits_for_a_gpu_worker_saying_so(cluster):
         executor.close()
         if gpu_worker is not None:
             stop([gpu_worker])
+
+
+def test_a_closed_client_is_replaced_at_the_next_step(cluster, executor):
+    # A client that gave up on a lost scheduler is closed; the next job must connect anew, not wait on it.
+    executor.client().close()
+    assert Running(executor, Job("j_reconnect"), 1).result(60) in {"cpu-0", "cpu-1"}
+    assert executor.client().status == "running"
