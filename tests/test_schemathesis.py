@@ -1,11 +1,11 @@
-"""schemathesis against a running server (issue 18): no server error and no response outside its documented schema.
+"""schemathesis against a running server (issue 18): no server error, no response outside what the OpenAPI documents.
 
 The run is bounded for CI on a loaded 2-core machine: a fixed seed, five examples per operation and mode
-(positive and negative), one worker, the examples and fuzzing phases: about 200 requests, 75 s with the machine
-at a load average of 12. The coverage phase (every boundary and type of every field: 9000 requests, over 10
-minutes here) was run by hand for issue 18 and is left out of CI, and so is the stateful phase: it links
-``GET /keys/me`` to ``DELETE /keys/{key_id}`` and would revoke the key the run authenticates with. Every request
-carries the admin key, so each operation is reached past its role check.
+(positive and negative), one worker, the examples and fuzzing phases: about 200 requests, 80-100 s with the
+machine at a load average of 12. The coverage phase (every boundary and type of every field: 8729 requests,
+408 s with two workers here, 0 failures) was run by hand for issue 18 and is left out of CI, and so is the
+stateful phase: it links ``GET /keys/me`` to ``DELETE /keys/{key_id}`` and would revoke the key the run
+authenticates with. Every request carries the admin key, so each operation is reached past its role check.
 
 Nothing moves: the software stop is latched before the run, so the jobs it manages to submit stay queued and the
 direct instrument commands answer 503, their documented answer while it is latched (503 is allowed there and
@@ -26,7 +26,10 @@ from tests.test_api_support import ServerProcess, write_config
 
 SEED = 18
 MAX_EXAMPLES = 5
-CHECKS = "not_a_server_error,response_schema_conformance"
+# Beyond no 5xx and the response schemas: every status, content type and header documented (issue 18 row 10 asks
+# for a complete OpenAPI), and invalid data refused.
+CHECKS = ("not_a_server_error,response_schema_conformance,status_code_conformance,content_type_conformance,"
+          "response_headers_conformance,negative_data_rejection")
 SKIPPED = r"^/api/v1/instrument/(stop|reset)$"
 CONFIG = """
 [[operations]]
