@@ -221,7 +221,8 @@ def test_headers_growing_beyond_the_header_limit_are_refused(flooded):
     # than the limit).
     with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as sock:
         sock.sendall(b"GET /api/v1/health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Padding: " + b"x" * 2 * DEFAULT_MAX_HEADER_BYTES)
-        answer = sock.recv(4096)
+        # The answer closes the connection; its head and body may arrive in separate segments.
+        answer = b"".join(iter(lambda: sock.recv(4096), b""))
     assert answer.startswith(b"HTTP/1.1 400 ") and answer.endswith(b"Invalid HTTP request received."), answer
     with srv.http() as http:
         assert http.get("/api/v1/health").status_code == 200
