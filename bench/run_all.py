@@ -31,6 +31,7 @@ BENCHMARKS: dict[str, list[list[str]]] = {
     "afva": [["accuracy"], ["lightfield"], ["repeat"], ["cost"], ["--write"]],
     "stop_latency": [["--seconds", "10"]],
     "store": [["--rounds", "15", "--jobs", "200", "--postgres", "--write"]],
+    "load": [["--clients", "50", "--seconds", "30"]],
     "cluster": [["--jobs", "4", "--repeat", "3"]],
 }
 
