@@ -21,7 +21,6 @@ import os
 import platform
 import sys
 import tempfile
-import threading
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -33,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench_service import CONFIG  # noqa: E402
-from bench_stop_latency import SWEEP  # noqa: E402
+from bench_stop_latency import SWEEP, sweeps_running  # noqa: E402
 from benchdoc import write_section  # noqa: E402
 from tests.test_api_support import ServerProcess, wait_for  # noqa: E402
 
@@ -124,22 +123,8 @@ def main() -> None:
             wait_for(lambda: not http.get("/api/v1/jobs", params={"state": ["queued", "running"]}).json()["items"],
                      120, "a first short sweep (homing, a job in the list)")
             idle = measured(server, args)
-            done = threading.Event()
-
-            def sweeps() -> None:
-                while not done.is_set():
-                    job = http.post("/api/v1/jobs", json=SWEEP).json()["id"]
-                    wait_for(lambda: done.is_set() or http.get(f"/api/v1/jobs/{job}").json()["state"]
-                             in ("succeeded", "failed"), 600, "the sweep to end")
-
-            runner = threading.Thread(target=sweeps, daemon=True)
-            runner.start()
-            time.sleep(2.0)  # the first sweep starts acquiring
-            busy = measured(server, args)
-            done.set()
-            runner.join()
-            for job in http.get("/api/v1/jobs", params={"state": "running"}).json()["items"]:
-                http.post(f"/api/v1/jobs/{job['id']}/cancel")
+            with sweeps_running(http):
+                busy = measured(server, args)
     finally:
         server.stop()
     lines = ["## API reads under load (issue 18)", "",

@@ -23,8 +23,10 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Iterator
 
 import httpx
 import numpy as np
@@ -80,6 +82,31 @@ def pages_tiff(pages: int = 100_000) -> bytes:
     return buffer.getvalue()
 
 
+@contextmanager
+def sweeps_running(http: httpx.Client) -> Iterator[None]:
+    """Z-sweeps one after another while the block runs; the one running at its end is cancelled and waited for."""
+    done = threading.Event()
+
+    def sweeps() -> None:
+        while not done.is_set():
+            job = http.post("/api/v1/jobs", json=SWEEP).json()["id"]
+            wait_for(lambda: done.is_set() or http.get(f"/api/v1/jobs/{job}").json()["state"]
+                     in ("succeeded", "failed"), 600, "the sweep to end")
+
+    runner = threading.Thread(target=sweeps, daemon=True)
+    runner.start()
+    time.sleep(2.0)  # the first sweep homes and starts acquiring
+    try:
+        yield
+    finally:
+        done.set()
+        runner.join()
+        for job in http.get("/api/v1/jobs", params={"state": "running"}).json()["items"]:
+            http.post(f"/api/v1/jobs/{job['id']}/cancel")
+        wait_for(lambda: not http.get("/api/v1/jobs", params={"state": "running"}).json()["items"], 300,
+                 "the last sweep to end")
+
+
 def stops_during_sweeps(http: httpx.Client, count: int) -> list[float]:
     timings = []
     for _ in range(count):
@@ -113,29 +140,13 @@ def main() -> None:
             idle = polled(server, True, args.seconds)
             rows += [("idle", "health", idle["health"]), ("idle", "stop", idle["stop"])]
 
-            done = threading.Event()
-
-            def sweeps() -> None:
-                while not done.is_set():
-                    job = http.post("/api/v1/jobs", json=SWEEP).json()["id"]
-                    wait_for(lambda: done.is_set() or http.get(f"/api/v1/jobs/{job}").json()["state"]
-                             in ("succeeded", "failed"), 600, "the sweep to end")
-
-            runner = threading.Thread(target=sweeps, daemon=True)
-            runner.start()
-            time.sleep(2.0)  # the first sweep homes and starts acquiring
-            sweep = polled(server, False, args.seconds)
-            done.set()
-            runner.join()
-            for job in http.get("/api/v1/jobs", params={"state": "running"}).json()["items"]:
-                http.post(f"/api/v1/jobs/{job['id']}/cancel")
-            wait_for(lambda: not http.get("/api/v1/jobs", params={"state": "running"}).json()["items"], 300,
-                     "the last sweep to end")
+            with sweeps_running(http):
+                sweep = polled(server, False, args.seconds)
             rows += [("Z-sweep running", "health", sweep["health"]), ("Z-sweep running", "status", sweep["status"]),
                      ("Z-sweep running", "stop (ends it)", stops_during_sweeps(http, 5))]
 
             bomb = pages_tiff()
-            done.clear()
+            done = threading.Event()
 
             def uploads() -> None:
                 with server.http() as uploader:
