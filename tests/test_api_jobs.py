@@ -86,7 +86,8 @@ def test_roles_decide_what_a_key_may_do(server, client):
         assert http.post("/api/v1/instrument/stop").status_code == 403
     with Client(server.url, viewer.key) as as_viewer:
         assert as_viewer.me().model_dump(exclude={"created_at"}) == {"id": viewer.id, "role": "viewer",
-                                                                     "label": "dashboard", "revoked_at": None}
+                                                                     "label": "dashboard", "revoked_at": None,
+                                                                     "expires_at": None}
     with server.http(operator.key) as http:
         assert http.get("/api/v1/keys").status_code == 403
         assert http.get("/api/v1/config").status_code == 403
