@@ -122,20 +122,36 @@ def _recorded(instrument: Instrument, writer: RawWriter) -> Iterator[None]:
     writer.finish(complete=True)
 
 
-def _prepare(head: Instrument, spec: CaptureSettings, warn: Callable[[str], None]) -> float:
-    """Reference the stage if needed, apply camera settings and light; returns the timeout for one frame, s."""
+def _prepare(head: Instrument, spec: CaptureSettings, warn: Callable[[str], None]) -> tuple[float, list[str]]:
+    """Reference the stage if needed, apply camera settings and light; returns the timeout for one frame, s, and the
+    light channels switched on."""
     stage, config = head.stage, head.config
     if not stage.is_referenced():
         warn("the stage was not referenced; it was homed before the acquisition")
         stage.home(timeout_s=config.stage.home_timeout_s)
     settings = head.camera.configure(exposure_us=spec.exposure_us, gain_db=spec.gain_db)
     # A measurement in the dark measures nothing: without a `light` in the spec, the configured default.
-    head.light.apply(spec.light if spec.light is not None else config.light.default_intensity_pct)
+    light = spec.light if spec.light is not None else config.light.default_intensity_pct
+    head.light.apply(light)
     # The LEDs rise after being switched (the simulated ones with a 1 ms time constant): a frame taken at once,
     # before any move, would be dimmer than the rest.
     time.sleep(LIGHT_SETTLE_S)
     # A camera that cannot report its exposure (NaN) gets the configured timeout alone (it was a NaN timeout).
-    return config.camera.timeout_s + (settings.exposure_us * 1e-6 if math.isfinite(settings.exposure_us) else 0.0)
+    timeout_s = config.camera.timeout_s + (settings.exposure_us * 1e-6 if math.isfinite(settings.exposure_us) else 0.0)
+    return timeout_s, sorted(channel for channel, pct in light.items() if pct > 0)
+
+
+def _check_light(head: Instrument, lit: list[str], where: str) -> None:
+    """The channels the acquisition switched on are still on. The light is set once, before the first frame: a
+    controller lost or power-cycled (it comes back dark) or switched off at its panel would otherwise leave the rest
+    of the acquisition in the dark, its frames kept as if they measured something. A lost link raises the driver's
+    :class:`~drivers.errors.ConnectionLost` / :class:`~drivers.errors.NotConnected` here."""
+    state = head.light.state()
+    dark = [channel for channel in lit if not state[channel].on]
+    if dark:
+        head.check_not_stopped()  # the software stop switches the light off: its reason is the job's
+        raise DeviceError(f"light: channel {', '.join(dark)} went off {where} (switched off, or the controller "
+                          "restarted)", device="light")
 
 
 @contextmanager
@@ -181,7 +197,7 @@ def acquire_zsweep(
     """
     targets = z_positions(spec.z_um)
     with _recorded(instrument, writer), instrument.session(job_id) as head, _camera_restored(head, spec, warn):
-        frame_timeout_s = _prepare(head, spec, warn)
+        frame_timeout_s, lit = _prepare(head, spec, warn)
         move = head.start_move(targets[0])
         for index, z_target in enumerate(targets):
             if cancelled():
@@ -198,6 +214,7 @@ def acquire_zsweep(
                 move = head.start_move(targets[index + 1])
             record = writer.add(index, z_target, z_um, frame)
             on_slice(record, frame.image)
+            _check_light(head, lit, f"after slice {index + 1} of {len(targets)}")  # while the stage moves on
     return writer.slices
 
 
@@ -224,7 +241,7 @@ def acquire_frames(
     frames = []
     with (_recorded(instrument, writer), instrument.session(job_id) as head, _camera_restored(head, spec, warn),
           scene()):
-        frame_timeout_s = _prepare(head, spec, warn)
+        frame_timeout_s, lit = _prepare(head, spec, warn)
         if z_um is not None:
             head.start_move(z_um).wait()
             head.check_not_stopped()
@@ -240,5 +257,6 @@ def acquire_frames(
             position_um = head.stage.position_um()
             writer.add(index, position_um if z_um is None else z_um, position_um, frame)
             frames.append(frame.image)
+            _check_light(head, lit, f"after frame {index + 1} of {count}")
             on_frame(index)
     return np.stack(frames)

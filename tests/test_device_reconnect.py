@@ -23,6 +23,7 @@ from drivers.emulation import EmulatorServer, make_emulator
 from drivers.errors import ConnectionLost, NotConnected
 from drivers.serial_link import RECONNECT_FIRST_S, RECONNECT_MAX_S
 from drivers.stage.gcs import GcsStage
+from api_schemas import Job
 from service.client import Client
 from tests.test_api_support import REPO, ServerProcess, free_port, wait_for, write_config
 
@@ -68,15 +69,21 @@ def _log_lines(server: ServerProcess, pattern: str) -> list[str]:
     return [line for line in server.output if re.search(pattern, line)]
 
 
+def _sweep_losing(client: Client, lose) -> Job:
+    """A long sweep that loses a device (``lose()``) once three slices are in; returns the job as it ended."""
+    job = client.submit({"kind": "zsweep", "z_um": {"start": 0, "stop": 300, "step": 1}, "light": {"A": 70}})
+    # Polled; the timeouts are for a loaded 2-core machine (the sweep homes and acquires in seconds).
+    wait_for(lambda: client.job(job.id).progress.done >= 3, 120, "the sweep to acquire over TCP")
+    lose()
+    failed = wait_for(lambda: (j := client.job(job.id)).state != "running" and j, 60, "the job to fail")
+    assert failed.state == "failed"
+    return failed
+
+
 def test_a_killed_stage_fails_its_sweep_and_the_next_job_after_its_return_succeeds(head):
     server, stage, light = head.server, head.stage, head.light
     with Client(server.url, server.key) as client, server.http() as http:
-        job = client.submit({"kind": "zsweep", "z_um": {"start": 0, "stop": 300, "step": 1}, "light": {"A": 70}})
-        # Polled; the timeouts are for a loaded 2-core machine (the sweep homes and acquires in seconds).
-        wait_for(lambda: client.job(job.id).progress.done >= 3, 120, "the sweep to acquire over TCP")
-        stage.kill()
-        failed = wait_for(lambda: (j := client.job(job.id)).state != "running" and j, 60, "the job to fail")
-        assert failed.state == "failed"
+        job = failed = _sweep_losing(client, stage.kill)
         assert failed.error.startswith(f"stage: link to {stage.url} lost: "), failed.error
         assert "slices were acquired and are kept as raw data" in failed.error
         raw = server.data_dir / "jobs" / job.id / "raw"
@@ -110,6 +117,21 @@ def test_a_killed_stage_fails_its_sweep_and_the_next_job_after_its_return_succee
     # One line when the outage began and one when it ended, however many attempts were made in between.
     assert len(_log_lines(server, rf"omm3d\.devices: stage: link to {stage.url} lost")) == 1, server.log()
     assert len(_log_lines(server, r"omm3d\.devices: stage: reconnected to ")) == 1, server.log()
+
+
+def test_a_light_controller_lost_mid_sweep_fails_the_sweep_naming_it(head):
+    # The light is set once, before the first frame: without a check the rest of the sweep would be taken in the
+    # dark and the job would succeed on frames that measure nothing.
+    server, light = head.server, head.light
+    port = int(light.url.rsplit(":", 1)[1])
+    with Client(server.url, server.key) as client, server.http() as http:
+        job = failed = _sweep_losing(client, light.stop)
+        assert failed.error.startswith(f"light: link to {light.url} lost"), failed.error
+        assert "slices were acquired and are kept as raw data" in failed.error
+        kept = json.loads((server.data_dir / "jobs" / job.id / "raw" / "acquisition.json").read_text())["slices"]
+        assert len(kept) >= 3
+        head.light = EmulatorServer(make_emulator("light"), tcp_port=port).start()
+        assert http.post("/api/v1/instrument/reconnect").status_code == 200
 
 
 def test_the_operator_reconnects_a_restarted_light_controller(head):
