@@ -16,12 +16,16 @@ import argparse
 import json
 import math
 import os
+import shutil
+import sqlite3
 import sys
 import tempfile
 from pathlib import Path
 from typing import Callable, TextIO
 
 import httpx
+import psycopg
+import sqlalchemy.exc
 from pydantic import TypeAdapter, ValidationError
 
 from drivers.config import ConfigError, load_config, validation_summary
@@ -67,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
             print("omm3d: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:
-        message = _one_line(exc, getattr(args, "server", None))
+        message = _one_line(exc, getattr(args, "server", None), getattr(args, "data_dir", None))
         if message is None:
             raise
         print(f"omm3d: {message}", file=sys.stderr)
@@ -82,7 +86,12 @@ _HTTP_WORDS = {
 }
 
 
-def _one_line(exc: Exception, server: str | None) -> str | None:
+_STORE_ERRORS = (sqlalchemy.exc.SQLAlchemyError, sqlite3.Error, psycopg.Error)
+_FULL_BYTES = 1 << 20
+"""Less free than this on the data directory's disk, and a job store error is said to be the full disk's."""
+
+
+def _one_line(exc: Exception, server: str | None, data_dir: str | None = None) -> str | None:
     """The one line that says what went wrong, in the user's words; ``None`` for a bug (its traceback is wanted)."""
     if isinstance(exc, ApiError):
         words = _HTTP_WORDS.get(exc.status, "the service answered with an error")
@@ -99,6 +108,11 @@ def _one_line(exc: Exception, server: str | None) -> str | None:
         return f"{exc.filename}: {exc.strerror}"
     if isinstance(exc, (ConfigError, DeviceError, ValueError, OSError)):
         return str(exc)
+    if isinstance(exc, _STORE_ERRORS):
+        # SQLAlchemy wraps the driver's error and appends a link; the driver's first line is what happened.
+        detail = str(getattr(exc, "orig", None) or exc).strip().splitlines()[0]
+        full = data_dir is not None and Path(data_dir).exists() and shutil.disk_usage(data_dir).free < _FULL_BYTES
+        return f"the job store failed: {detail}" + (f" (the disk of {data_dir} is full)" if full else "")
     return None
 
 

@@ -11,11 +11,12 @@ import os
 import shutil
 import sqlite3
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from tests.test_api_support import ServerProcess, wait_for, write_config
+from tests.test_api_support import REPO, ServerProcess, wait_for, write_config
 
 MIN_FREE_BYTES = 4 << 20
 MiB = 1 << 20
@@ -96,3 +97,16 @@ def test_a_full_disk_refuses_jobs_with_507_fails_a_filling_job_clearly_and_recov
         assert db.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
         states = dict(db.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state").fetchall())
     assert states == {"failed": 1, "succeeded": 1}
+
+
+def test_a_key_made_on_a_full_disk_fails_in_one_line(small_fs):
+    # `omm3d keys create` works on the data directory's job store itself (no server): on a full disk SQLite cannot
+    # open its journal, and the CLI says so in one line instead of SQLAlchemy's traceback.
+    data = small_fs / "data"
+    command = [sys.executable, "-m", "service.cli", "keys", "create", "--role", "viewer", "--data-dir", str(data)]
+    assert subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=120).returncode == 0
+    _leave_free(small_fs / "ballast", 0)
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1 and done.stdout == "", done
+    [line] = done.stderr.splitlines()
+    assert line.startswith("omm3d: the job store failed: ") and line.endswith(f"(the disk of {data} is full)"), line
