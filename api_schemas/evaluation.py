@@ -15,7 +15,7 @@ from pydantic import (AfterValidator, Field, StrictBool, ValidationError, Valida
                       model_validator)
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from api_schemas.common import Model
+from api_schemas.common import Model, SafeText
 from processing.evaluation import areal, features, filters, form, profiles, regions, spec
 
 RegionUnit = Literal[regions.REGION_UNITS]
@@ -250,15 +250,10 @@ class EvaluationPlan(Model):
         return value
 
 
-NOTE_PATTERN = r"^[^\x00-\x1f\x7f\u202a-\u202e\u2066-\u2069]*$"
-"""Free text without control characters or bidirectional overrides (which could make a note read otherwise in a
-log or a report than it is stored)."""
-
-
 class JobEvaluationCreate(EvaluationPlan):
     """``POST /api/v1/jobs/{id}/evaluations``: evaluate a finished job's height map again, and keep the result."""
 
-    note: str = Field("", max_length=500, pattern=NOTE_PATTERN,
+    note: SafeText = Field("", max_length=500,
                       description="Why, for people (\"step A/B from the dashboard\").")
 
 

@@ -116,8 +116,9 @@ def test_solver_prior_compiled_matches_torch_and_its_gradient(test_seed, record_
     ref = float(_btv_torch(torch.from_numpy(x), drs, dcs, weights, ref_grad, torch.empty(2, x.size,
                                                                                           dtype=torch.float64)))
     record_property("prior_rel_err", abs(value - ref) / ref)
-    # float64 throughout except the kernel's float32 weights and eps^2 (relative rounding 6e-8): a missed border
-    # pair or a wrong weight changes the value by >= 1e-3 of itself.
+    # float64 throughout except the kernel's float32 weights and eps^2 (relative rounding 6e-8): value and gradient
+    # held to 1e-6 of their size, ~16 of those roundings; a missed border pair or a wrong weight changes the value
+    # by >= 1e-3 of itself.
     assert value == pytest.approx(ref, rel=1e-6)
     assert np.abs(grad - ref_grad.numpy()).max() < 1e-6 * np.abs(grad).max()
     # Central difference along a random direction: measured 0.6-1.1e-7 relative at seeds 30-32 (truncation, h^2:
