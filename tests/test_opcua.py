@@ -90,6 +90,14 @@ def head(tmp_path_factory):
         light.stop()
 
 
+def _audit(http, action: str, target: str | None = None) -> dict:
+    """The newest audit line of ``action`` (on ``target``): an OPC UA call leaves the line its HTTP twin does."""
+    lines = [line for line in http.get("/api/v1/audit", params={"action": action}).json()["items"]
+             if target is None or line["target"] == target]
+    assert lines, f"no {action} audit line for {target}"
+    return lines[0]
+
+
 def _client_certificate(folder: Path) -> tuple[Path, Path]:
     key = cert_gen.generate_private_key()
     cert = cert_gen.generate_self_signed_app_certificate(
@@ -415,6 +423,9 @@ def test_abort_cancels_the_running_job(head):
                 events = await until(lambda: recorder.results(job_id), JOB_TIMEOUT_S, "ResultReady")
                 assert events[0].ResultState == 3  # aborted
                 assert http.get(f"/api/v1/jobs/{job_id}").json()["state"] == "cancelled"
+                line = _audit(http, "job.cancelled", job_id)
+                assert line["actor_label"] == "plc operator"
+                assert line["detail"] == "OPC UA Abort: asked to stop while running"
             await until(lambda: s.states(), 10, "Ready after Abort", ("Operational", "Ready"))
             again = await s.cause(s.auto, "Abort")
             assert again.StatusCode.value == ua.StatusCodes.BadInvalidState  # nothing left to abort
@@ -545,6 +556,9 @@ def test_halt_and_the_http_stop_halt_the_head_and_reset_makes_it_ready(head):
                 assert (await s.cause(s.machine, "Reset")).StatusCode.is_good()
                 assert await s.states() == ("Operational", "Ready")
                 assert not http.get("/api/v1/instrument").json()["emergency_stopped"]
+                stopped, reset = _audit(http, "instrument.stopped"), _audit(http, "instrument.reset")
+                assert (stopped["actor_label"], reset["actor_label"]) == ("plc operator", "plc operator")
+                assert stopped["detail"].startswith("OPC UA Halt by ") and reset["detail"] == "OPC UA Reset"
                 http.post("/api/v1/instrument/stop", json={"reason": "door opened"})
                 await until(lambda: s.states(), 10, "Halted by the HTTP stop", ("Halted", ""))
                 http.post("/api/v1/instrument/reset")

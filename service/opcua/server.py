@@ -461,12 +461,17 @@ class OpcUaServer:
         await self._refresh()
         return [ua.Variant(ua.JobIdDataType(Id=job.id)), ua.Variant(0, ua.VariantType.Int32)]
 
-    async def _cancel_hardware_jobs(self, states: tuple[str, ...]) -> list[str]:
+    async def _cancel_hardware_jobs(self, states: tuple[str, ...], method: str) -> list[str]:
+        """Cancel the hardware lane's jobs in ``states``, each with the audit line an HTTP cancel writes."""
+        actor = CALLER.get().key_id
+
         def cancel() -> list[str]:
             jobs, _ = self.svc.store.list_jobs(list(states), limit=200)
             ids = [j.id for j in jobs if j.lane == "hardware"]
             for job_id in ids:
-                self.svc.queue.cancel(job_id)
+                job = self.svc.queue.cancel(job_id)
+                self.svc.store.record(actor, "job.cancelled", job_id, f"OPC UA {method}: " + (
+                    "asked to stop while running" if job.state == "running" else "cancelled before it started"))
             return ids
         return await asyncio.to_thread(cancel)
 
@@ -478,7 +483,7 @@ class OpcUaServer:
         _, auto = await self._refresh()
         if auto != "SingleExecution":
             raise MethodRefused(ua.StatusCodes.BadInvalidState, f"Abort: no job to abort (AutomaticMode is {auto})")
-        cancelled = await self._cancel_hardware_jobs(("queued", "running"))
+        cancelled = await self._cancel_hardware_jobs(("queued", "running"), "Abort")
         log.info("OPC UA Abort by %s: cancelled %s", CALLER.get().name, ", ".join(cancelled))
         return [ua.Variant(0, ua.VariantType.Int32)]
 
@@ -489,7 +494,7 @@ class OpcUaServer:
         _, auto = await self._refresh()
         if auto != "SingleExecution":
             raise MethodRefused(ua.StatusCodes.BadInvalidState, f"Stop: nothing executes (AutomaticMode is {auto})")
-        await self._cancel_hardware_jobs(("queued",))
+        await self._cancel_hardware_jobs(("queued",), "Stop")
         return [ua.Variant(0, ua.VariantType.Int32)]
 
     async def _halt(self, *args: Any) -> list[ua.Variant]:
@@ -497,9 +502,10 @@ class OpcUaServer:
         power down. Always executable (OPC 40100-1, 8.2.2.4)."""
         self._require("operator")
         cause, description = _cause(args)
-        user = CALLER.get().name
-        await asyncio.to_thread(self.svc.instrument.emergency_stop,
-                                f"OPC UA Halt by {user} (cause {cause}{': ' + description if description else ''})")
+        reason = f"OPC UA Halt by {CALLER.get().name} (cause {cause}{': ' + description if description else ''})"
+        await asyncio.to_thread(self.svc.instrument.emergency_stop, reason)
+        # After the stop, as HTTP's: the stop never waits for the database's write lock.
+        await asyncio.to_thread(self.svc.store.record, CALLER.get().key_id, "instrument.stopped", None, reason)
         await self._refresh()
         return [ua.Variant(0, ua.VariantType.Int32)]
 
@@ -512,6 +518,7 @@ class OpcUaServer:
         if auto == "SingleExecution":
             raise MethodRefused(ua.StatusCodes.BadInvalidState, "Reset: a job executes; Abort it first")
         await asyncio.to_thread(self.svc.instrument.reset)
+        await asyncio.to_thread(self.svc.store.record, CALLER.get().key_id, "instrument.reset", None, "OPC UA Reset")
         self.svc.queue.wake()  # hardware jobs held while the stop was latched may start (as HTTP's reset does)
         self._fault = None
         await self._show_state("auto", None)
