@@ -417,8 +417,10 @@ class JobState(str, Enum):
 
 
 class Progress(Model):
-    phase: Literal["queued", "acquiring", "processing", "writing", "done"] = Field(
-        "queued", description="What the job is doing now.")
+    phase: Literal["queued", "acquiring", "processing", "waiting_for_gpu", "writing", "done"] = Field(
+        "queued", description="What the job is doing now. `waiting_for_gpu`: its GPU step waits for a worker of "
+                              "the Dask cluster with a GPU (`[processing] gpu = \"wait\"`); `processing` again "
+                              "once one joins.")
     done: int = Field(0, ge=0, description="Slices acquired (or processed) so far.")
     total: int = Field(0, ge=0, description="Slices in the job.")
     fraction: float = Field(0.0, ge=0, le=1, description="Overall progress, 0..1.")

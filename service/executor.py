@@ -11,8 +11,8 @@ job is to stop, so a step stops between its slices, planes or epochs. On a clust
 cancelled regardless.
 
 ``gpu=True`` tags the task ``resources={"GPU": 1}``: only workers started with ``--resources GPU=1`` take it. When
-none is connected, ``[processing] gpu`` decides: ``"wait"`` (the job warns that it waits, and stays in its
-processing phase until such a worker joins or the job is cancelled) or ``"cpu"`` (the task runs untagged on any
+none is connected, ``[processing] gpu`` decides: ``"wait"`` (the job warns that it waits, and its phase is
+:data:`WAITING_PHASE` until such a worker joins or the job is cancelled) or ``"cpu"`` (the task runs untagged on any
 worker, with a warning). A worker that dies mid-task is replaced by the scheduler, which reruns the task on another
 worker up to its ``distributed.scheduler.allowed-failures`` times (3 by default); then the step fails with
 :class:`ExecutorError`, naming the cause, and so does a scheduler that cannot be reached.
@@ -49,6 +49,10 @@ CANCEL_GRACE_S = 0.5
 """How long a cancelled task may take to reach its next check before it is released (the job ends within 1 s)."""
 LOST_SCHEDULER_S = 30.0
 """How long the service waits for a lost scheduler connection to come back before the step fails."""
+WAITING_PHASE = "waiting_for_gpu"
+"""The job's phase while its GPU step waits for a worker with a GPU; ``processing`` again once one is connected."""
+GPU_LOOK_S = 0.5
+"""How often a waiting GPU step asks the scheduler whether a worker with a GPU has joined."""
 
 
 class ExecutorError(ValueError):
@@ -157,30 +161,33 @@ class DaskExecutor:
         if progress is not None:
             self._listeners[key] = progress
             kwargs = {**kwargs, "progress": WorkerProgress(key, cancel.name)}
-        future = client.submit(fn, *args, key=key, resources=self._resources(context, gpu), pure=False, **kwargs)
+        resources, waiting = self._resources(context, gpu)
+        future = client.submit(fn, *args, key=key, resources=resources, pure=False, **kwargs)
         try:
-            return self._result(client, future, context, cancel)
+            return self._result(client, future, context, cancel, waiting)
         finally:
             self._listeners.pop(key, None)
             future.release()
             if client.status == "running":
                 cancel.clear()  # the scheduler forgets a cleared event nobody waits on
 
-    def _resources(self, context: "JobContext", gpu: bool) -> dict | None:
+    def _resources(self, context: "JobContext", gpu: bool) -> tuple[dict | None, bool]:
+        """The task's resources, and whether it waits for a GPU worker (the job then in :data:`WAITING_PHASE`)."""
         if not gpu:
-            return None
+            return None, False
         if self.gpu_workers():
-            return GPU
+            return GPU, False
         if self.gpu_policy == "cpu":
             context.warn(f"no worker of the Dask cluster at {self.address} offers a GPU (resources GPU=1): this GPU "
                          "step runs on a CPU worker ([processing] gpu = \"cpu\")")
-            return None
+            return None, False
         context.warn(f"waiting for a worker with a GPU (resources GPU=1) at {self.address}: none is connected; the "
-                     "job stays in its processing phase until one joins or the job is cancelled "
+                     f"job's phase is {WAITING_PHASE} until one joins or the job is cancelled "
                      "([processing] gpu = \"wait\")")
-        return GPU
+        context.set_phase(WAITING_PHASE)
+        return GPU, True
 
-    def _result(self, client, future, context: "JobContext", cancel) -> Any:
+    def _result(self, client, future, context: "JobContext", cancel, waiting: bool) -> Any:
         from distributed import KilledWorker
 
         # Waited for here, not with future.result(timeout=...): under load that timeout can end in distributed's
@@ -188,7 +195,13 @@ class DaskExecutor:
         done = threading.Event()
         future.add_done_callback(lambda _: done.set())
         lost_since: float | None = None
+        looked_at = time.monotonic()
         while not done.wait(POLL_S):
+            if waiting and time.monotonic() - looked_at >= GPU_LOOK_S:
+                looked_at = time.monotonic()
+                if client.status == "running" and self.gpu_workers():
+                    waiting = False
+                    context.set_phase("processing")  # the scheduler hands the task to the worker that joined
             if context.cancelled():
                 cancel.set()
                 if done.wait(CANCEL_GRACE_S):
@@ -203,6 +216,8 @@ class DaskExecutor:
                 future.cancel()
                 raise ExecutorError(f"the connection to the Dask scheduler at {self.address} was lost for "
                                     f"{LOST_SCHEDULER_S:g} s")
+        if waiting:  # it ended before the next look
+            context.set_phase("processing")
         if future.status in ("cancelled", "lost"):  # the scheduler forgot it (connection lost)
             raise ExecutorError(f"the Dask scheduler at {self.address} lost the task")
         try:

@@ -67,6 +67,11 @@ class JobContext:
         self._queue.store.set_progress(self.id, phase, done, total, min(1.0, fraction), eta_s)
         self._queue.publish(self.id, "progress")
 
+    def set_phase(self, phase: str) -> None:
+        """Say what the job does now without changing its counts (a GPU step waiting for a cluster worker)."""
+        self._queue.store.set_phase(self.id, phase)
+        self._queue.publish(self.id, "progress")
+
     def processing_progress(self, total: int) -> ProgressCallback:
         """The callback of a long processing step (AFVA training): reports it after the acquisition's share, with
         the step's time estimate, and stops it with :class:`JobCancelled` when the job is to stop."""

@@ -21,18 +21,23 @@ without Dask's MALLOC_TRIM_THRESHOLD_, which made the processing ~5x slower)."""
 
 class Job:
     """What :class:`service.executor.DaskExecutor` and :class:`~service.executor.InProcess` read of a
-    :class:`service.queue.JobContext`: its id, its warnings, whether to stop (set :attr:`stop`)."""
+    :class:`service.queue.JobContext`: its id, its warnings, the phases it was set to, whether to stop (set
+    :attr:`stop`)."""
 
     def __init__(self, job_id: str = "j_test") -> None:
         self.id = job_id
         self.stop = threading.Event()
         self.warnings: list[str] = []
+        self.phases: list[str] = []
 
     def cancelled(self) -> bool:
         return self.stop.is_set()
 
     def warn(self, message: str) -> None:
         self.warnings.append(message)
+
+    def set_phase(self, phase: str) -> None:
+        self.phases.append(phase)
 
 
 def stop(procs: list[subprocess.Popen]) -> None:

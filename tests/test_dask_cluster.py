@@ -25,7 +25,7 @@ import tifffile
 
 from drivers.config import ProcessingConfig
 from service.acquire import JobCancelled
-from service.executor import TOPIC, DaskExecutor, ExecutorError
+from service.executor import TOPIC, WAITING_PHASE, DaskExecutor, ExecutorError
 from tests.test_api_support import REPO, ServerProcess, wait_for, write_config
 
 pytest.importorskip("distributed")
@@ -213,19 +213,24 @@ def test_a_gpu_step_waits_for_a_gpu_worker_saying_so(cluster):
         waiting = Running(executor, job, 2, gpu=True)
         wait_for(lambda: job.warnings, 30, "the waiting step's warning")
         assert job.warnings == [f"waiting for a worker with a GPU (resources GPU=1) at {cluster.address}: none is "
-                                "connected; the job stays in its processing phase until one joins or the job is "
+                                "connected; the job's phase is waiting_for_gpu until one joins or the job is "
                                 'cancelled ([processing] gpu = "wait")']
-        time.sleep(1.0)  # two CPU workers idle: still waiting
-        assert not waiting.ended.is_set() and waiting.progress == []
+        time.sleep(1.0)  # two CPU workers idle: still waiting, for more than one look at the workers (GPU_LOOK_S)
+        assert not waiting.ended.is_set() and waiting.progress == [] and job.phases == [WAITING_PHASE]
         asked = time.monotonic()
         job.stop.set()
         assert isinstance(waiting.result(5), JobCancelled) and time.monotonic() - asked < 1.0
+        assert job.phases == [WAITING_PHASE]  # it ended waiting
 
         job = Job("j_gpu_wait_2")
-        waiting = Running(executor, job, 2, gpu=True)
+        waiting = Running(executor, job, 60, gpu=True)  # 3 s once it runs
         wait_for(lambda: job.warnings, 30, "the waiting step's warning")
         gpu_worker = cluster.worker("gpu-0", "--resources", "GPU=1")
-        assert waiting.result(120) == "gpu-0"
+        # The phase goes back to processing as the worker joins (seen within GPU_LOOK_S), while the step runs.
+        wait_for(lambda: len(job.phases) == 2, 120, "the phase to leave waiting_for_gpu")
+        assert job.phases == [WAITING_PHASE, "processing"] and not waiting.ended.is_set()
+        assert waiting.result(120) == "gpu-0" and job.phases == [WAITING_PHASE, "processing"]
+        assert waiting.progress[-1] == (60, 60)
     finally:
         executor.close()
         if gpu_worker is not None:

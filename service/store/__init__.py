@@ -387,6 +387,10 @@ class Store:
         self._run("set_job", *_PROGRESS, job_id=job_id, v_phase=phase, v_done=done, v_total=total,
                   v_fraction=fraction, v_eta_s=eta_s)
 
+    def set_phase(self, job_id: str, phase: str) -> None:
+        """The job's phase alone, its counts as the step last reported them."""
+        self._run("set_job", "phase", job_id=job_id, v_phase=phase)
+
     def add_warning(self, job_id: str, message: str) -> None:
         with self._transaction() as db:
             warnings = [*db.job(job_id).warnings, message]

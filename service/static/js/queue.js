@@ -90,7 +90,7 @@ function update(tr, state, progress, message) {
   stateCell.textContent = message && FINAL.has(state) && state !== "succeeded" ? `${state}: ${message}` : state;
   stateCell.className = `state state-${state}`;
   tr.querySelector("progress").value = progress.fraction;
-  tr.querySelector(".pct").textContent = `${percent(progress.fraction)} ${progress.phase}` +
+  tr.querySelector(".pct").textContent = `${percent(progress.fraction)} ${progress.phase.replaceAll("_", " ")}` +
     (progress.total ? ` ${progress.done}/${progress.total}` : "") +
     (progress.eta_s != null && !FINAL.has(state) ? `, about ${Math.round(progress.eta_s)} s left` : "");
   const cancel = tr.querySelector(".cancel");
