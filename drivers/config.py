@@ -213,6 +213,11 @@ class OpcUaConfig(_Section):
         ["Basic256Sha256_SignAndEncrypt"], min_length=1,
         description="Endpoints offered; 'None' (no signing, no encryption) only on a loopback host.")
     allow_anonymous: bool = Field(False, description="Sessions without a user get the viewer role.")
+    client_certificates: Literal["any", "trusted"] = Field(
+        "any", description="'trusted': only client application certificates in DATA_DIR/opcua/trusted/ (or issued "
+                           "by a CA there), not revoked by a CRL in DATA_DIR/opcua/revoked/; a refused one is kept in "
+                           "DATA_DIR/opcua/rejected/. 'any': every client certificate (the user is authenticated by "
+                           "the API key either way).")
     http_url: str | None = Field(None, description="Base URL of the HTTP API in result file URLs; unset: the "
                                                    "address `omm3d serve` listens on.")
 

@@ -23,22 +23,25 @@ import stat
 import subprocess
 import sys
 import time
+import tomllib
 import xml.etree.ElementTree as ET
 from contextlib import asynccontextmanager
 from pathlib import Path
 
 import httpx
 import pytest
-from asyncua import Client, ua
+from asyncua import Client, Server, ua
 from asyncua.crypto import cert_gen
 from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 from cryptography import x509
+from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
 from pydantic import ValidationError
 
 from drivers.config import OpcUaConfig
 from drivers.emulation import EmulatorServer, make_emulator
+from service.opcua.certs import client_trust_list, server_certificate
 from service.opcua.model import HeadState, device_fault, vision_states
 from tests.test_api_programs import STEP_TOML, STEP_UM
 from tests.test_api_support import REPO, ServerProcess, free_port, write_config
@@ -507,6 +510,50 @@ def test_sessions_need_a_valid_key_and_the_key_file_is_private(head):
     assert "urn:omm3d:test-head" in uris.get_values_for_type(x509.UniformResourceIdentifier)
 
 
+def test_a_trust_list_admits_only_the_client_certificates_in_it(tmp_path):
+    """`client_certificates = "trusted"`: asyncua's own server with the service's validator, real clients. A
+    certificate in trusted/ opens a session; another is refused and kept in rejected/; moved to trusted/ it is
+    admitted without a restart."""
+    trusted, stranger = tmp_path / "trusted-client", tmp_path / "stranger"
+    trusted.mkdir(), stranger.mkdir()
+    certs = {"trusted": _client_certificate(trusted), "stranger": _client_certificate(stranger)}
+    pki = tmp_path / "data" / "opcua"
+
+    async def connect(endpoint: str, who: str) -> None:
+        client = Client(endpoint, timeout=10)
+        client.application_uri = "urn:omm3d:test-client"
+        await client.set_security(SecurityPolicyBasic256Sha256, *map(str, certs[who]),
+                                  mode=ua.MessageSecurityMode.SignAndEncrypt)
+        async with client:
+            await client.nodes.server_state.read_value()
+
+    async def flow() -> None:
+        server = Server()
+        await server.init()
+        endpoint = f"opc.tcp://127.0.0.1:{free_port()}/trust"
+        server.set_endpoint(endpoint)
+        await server.set_application_uri("urn:omm3d:trust-test")
+        cert, key = server_certificate(tmp_path / "data", "urn:omm3d:trust-test")
+        await server.load_certificate(str(cert))
+        await server.load_private_key(str(key))
+        server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
+        server.set_certificate_validator(await client_trust_list(tmp_path / "data"))
+        shutil.copy(certs["trusted"][0], pki / "trusted" / "plc.der")
+        async with server:
+            await connect(endpoint, "trusted")
+            with pytest.raises(ua.uaerrors.BadCertificateUntrusted):
+                await connect(endpoint, "stranger")
+            thumbprint = x509.load_der_x509_certificate(certs["stranger"][0].read_bytes()).fingerprint(
+                hashes.SHA1()).hex()
+            (rejected,) = (pki / "rejected").iterdir()
+            assert rejected.name == f"{thumbprint}.der"
+            rejected.rename(pki / "trusted" / rejected.name)
+            await connect(endpoint, "stranger")
+            assert list((pki / "rejected").iterdir()) == []
+
+    asyncio.run(flow())
+
+
 def test_node_opcua_runs_the_same_flow(head):
     _needs_node()
     proc = subprocess.run(["node", str(NODE_DIR / "flow.mjs"), head["endpoint"], head["keys"]["operator"], "step",
@@ -526,6 +573,13 @@ def test_node_opcua_runs_the_same_flow(head):
         job = http.get(f"/api/v1/jobs/{out['job']}").json()
     assert (job["state"], job["spec"]["serial"], job["spec"]["context"]) == ("succeeded", "node-4711",
                                                                            {"meas_id": "node-meas-1"})
+
+
+def test_the_configuration_in_the_docs_is_valid():
+    text = (REPO / "docs" / "opcua.md").read_text(encoding="utf-8")
+    block = text.split("```toml\n[opcua]\n", 1)[1].split("```", 1)[0]
+    config = OpcUaConfig.model_validate(tomllib.loads(block))
+    assert (config.host, config.client_certificates) == ("0.0.0.0", "trusted")
 
 
 def test_the_python_client_in_the_docs_runs(head, tmp_path):

@@ -1,4 +1,5 @@
-"""The server's application instance certificate, made on first start and kept in the data directory.
+"""The server's application instance certificate, made on first start and kept in the data directory; the
+clients' trust list.
 
 OPC UA's signed and encrypted channels (Basic256Sha256) need the server's own certificate: a self-signed X.509
 certificate whose subject alternative names carry the application URI and the host (OPC 10000-6, 6.2.2). It is
@@ -8,12 +9,20 @@ next start) into ``DATA_DIR/opcua/``; the private key is readable by the service
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 
+from asyncua import ua
+from asyncua.common.utils import ServiceError
 from asyncua.crypto import cert_gen
+from asyncua.crypto.truststore import TrustStore
+from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
+from asyncua.ua import ApplicationDescription
 from cryptography import x509
+from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
@@ -23,6 +32,8 @@ CERT_DIR = "opcua"
 CERT_FILE = "server-cert.der"
 KEY_FILE = "server-key.pem"
 VALID_DAYS = 3650
+
+log = logging.getLogger("omm3d.opcua")
 
 
 def server_certificate(data_dir: str | Path, application_uri: str) -> tuple[Path, Path]:
@@ -46,3 +57,51 @@ def server_certificate(data_dir: str | Path, application_uri: str) -> tuple[Path
     with atomic_path(cert_path) as tmp:
         tmp.write_bytes(cert.public_bytes(Encoding.DER))
     return cert_path, key_path
+
+
+TRUSTED_DIR = "trusted"
+REVOKED_DIR = "revoked"
+REJECTED_DIR = "rejected"
+
+
+async def client_trust_list(data_dir: str | Path
+                            ) -> Callable[[x509.Certificate, ApplicationDescription], Awaitable[None]]:
+    """A certificate validator that accepts only the client application certificates an administrator trusts.
+
+    Trusted: a certificate (DER or PEM) in ``DATA_DIR/opcua/trusted/``, or one issued by a CA certificate there,
+    unrevoked by the CRLs in ``DATA_DIR/opcua/revoked/``, in its validity period, carrying the client's application
+    URI and the client key usages (asyncua's ``TRUSTED_VALIDATION``). The folders follow OPC 10000-12's
+    trusted/rejected split: a refused certificate is written to ``rejected/`` under its SHA-1 thumbprint, so an
+    administrator trusts a new client by moving its file to ``trusted/``; the folders are read again when an
+    unknown certificate arrives, so that takes no restart.
+    """
+    folder = Path(data_dir) / CERT_DIR
+    for name in (TRUSTED_DIR, REVOKED_DIR, REJECTED_DIR):
+        (folder / name).mkdir(parents=True, exist_ok=True)
+
+    async def read_folders() -> CertificateValidator:
+        store = TrustStore([folder / TRUSTED_DIR], [folder / REVOKED_DIR])
+        if any((folder / TRUSTED_DIR).iterdir()):  # asyncua cannot build an empty store; an unloaded one trusts none
+            await store.load()
+        return CertificateValidator(CertificateValidatorOptions.TRUSTED_VALIDATION
+                                    | CertificateValidatorOptions.PEER_CLIENT, store)
+
+    validator = await read_folders()
+
+    async def validate(certificate: x509.Certificate, application: ApplicationDescription) -> None:
+        nonlocal validator
+        try:
+            await validator.validate(certificate, application)
+            return
+        except ServiceError:
+            validator = await read_folders()  # an administrator may have moved the certificate to trusted/ since
+        try:
+            await validator.validate(certificate, application)
+        except ServiceError:
+            thumbprint = certificate.fingerprint(hashes.SHA1()).hex()
+            with atomic_path(folder / REJECTED_DIR / f"{thumbprint}.der") as tmp:
+                tmp.write_bytes(certificate.public_bytes(Encoding.DER))
+            log.warning("OPC UA: client certificate %s (%s) refused; kept in %s", thumbprint,
+                        application.ApplicationUri, folder / REJECTED_DIR)
+            raise
+    return validate

@@ -33,7 +33,7 @@ from service.deps import Service
 from service.errors import ApiError
 from service.opcua import model
 from service.opcua.auth import CALLER, ApiKeyUserManager, CallerRuleset, caller_may
-from service.opcua.certs import server_certificate
+from service.opcua.certs import client_trust_list, server_certificate
 from service.routers.jobs import job_resource, submit_job
 from service.store import JobRecord
 
@@ -160,6 +160,8 @@ class OpcUaServer:
             cert, key = server_certificate(self.svc.data.root, application_uri)
             await server.load_certificate(str(cert))
             await server.load_private_key(str(key))
+        if config.client_certificates == "trusted":
+            server.set_certificate_validator(await client_trust_list(self.svc.data.root))
         server.set_security_policy(policies, permission_ruleset=CallerRuleset())
         tokens = [ua.UserNameIdentityToken] + ([ua.AnonymousIdentityToken] if config.allow_anonymous else [])
         server.set_identity_tokens(tokens)
