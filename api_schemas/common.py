@@ -68,7 +68,8 @@ def error_responses(*codes: int) -> dict[int | str, dict]:
         429: "Too many failed authentications from this client; `Retry-After` says when to try again.",
         502: "A device failed: it refused the command, answered garbage, or its link is lost (`detail` names the "
              "device and command).",
-        503: "The instrument is emergency-stopped or not available.",
+        503: "The instrument is emergency-stopped or not available, or the Dask cluster that processes "
+             "(`[processing] address`) cannot run the step.",
         504: "A device did not answer within its timeout.",
         507: "Not enough free space in the data directory for the job or upload (`detail` says how much is free "
              "and needed).",

@@ -263,8 +263,32 @@ def close_all() -> None:
 
 def runner(queue: "JobQueue", context: "JobContext") -> Run:
     """The ``run`` of ``context``'s job on its instrument's ``[processing]`` executor."""
-    executor = executor_for(queue.instrument.config.processing)
+    return _bound(executor_for(queue.instrument.config.processing), context)
 
+
+class Request:
+    """What the seam reads of a job, for a step that an API request runs outside any job (a finished job's
+    evaluation): the request waits for it, nobody cancels it, and it has no GPU step to wait for."""
+
+    def __init__(self, label: str) -> None:
+        self.id = label
+
+    def cancelled(self) -> bool:
+        return False
+
+    def warn(self, message: str) -> None:
+        log.warning("%s: %s", self.id, message)
+
+    def set_phase(self, phase: str) -> None:
+        """A request has no phase."""
+
+
+def request_runner(config: ProcessingConfig, label: str) -> Run:
+    """The ``run`` of a request's step named ``label`` (part of its task key) on ``config``'s executor."""
+    return _bound(executor_for(config), Request(label))
+
+
+def _bound(executor: Executor, context: "JobContext | Request") -> Run:
     def run(fn: Callable[..., Any], /, *args: Any, gpu: bool = False, progress: Callable[..., None] | None = None,
             **kwargs: Any) -> Any:
         return executor.run(context, fn, args, kwargs, gpu=gpu, progress=progress)

@@ -3,12 +3,14 @@ nannies) on loopback, and ``omm3d serve`` instances whose ``[processing] address
 
 Through the service: a reprocess on the cluster writes results bit-identical to the in-process processing of the
 same raw data (the Z-sweep's own, streamed in the service), and the progress logged by the worker reaches the job's
-SSE stream. Through :class:`service.executor.DaskExecutor` with a step of this module that takes its time (the
+SSE stream; a program's evaluation and the evaluation of a finished job run on a worker and give this process's
+numbers. Through :class:`service.executor.DaskExecutor` with a step of this module that takes its time (the
 service's own steps last well under a second on the small test head, and AFVA training, the long one, takes tens of
 seconds an epoch on this loaded machine): a cancel ends the step within a second and stops the worker's task at its
 next check; a worker killed mid-task is replaced and the task rerun, and once the scheduler's allowed failures are
 used up the step fails naming the cause; a GPU step on a cluster without GPU workers runs on a CPU worker
-(``gpu = "cpu"``) or waits, saying so, until a worker with ``--resources GPU=1`` joins (``gpu = "wait"``).
+(``gpu = "cpu"``) or waits, saying so and in phase ``waiting_for_gpu``, until a worker with ``--resources GPU=1``
+joins (``gpu = "wait"``).
 """
 
 from __future__ import annotations
@@ -23,9 +25,12 @@ import numpy as np
 import pytest
 import tifffile
 
+from api_schemas.programs import ProgramDefinition
 from drivers.config import ProcessingConfig
 from service.acquire import JobCancelled
+from service.evaluations import evaluate_height_map, load_height_map
 from service.executor import TOPIC, WAITING_PHASE, DaskExecutor, ExecutorError
+from service.files import DataDir
 from tests.test_api_support import REPO, ServerProcess, wait_for, write_config
 
 pytest.importorskip("distributed")
@@ -102,6 +107,40 @@ def test_reprocess_on_the_cluster_is_bit_identical_to_in_process(server, client,
         np.testing.assert_array_equal(tifffile.imread(there / name), tifffile.imread(here / name), err_msg=name)
     for name in ("all_in_focus.png", "points.ply", "edges.ply"):
         assert (there / name).read_bytes() == (here / name).read_bytes(), name
+
+
+PROGRAM = {
+    "description": "Height of the 30 um step, evaluated on the cluster",
+    "acquisition": SWEEP,
+    "evaluation": [{"id": "step", "kind": "step_height",
+                    "reference": {"shape": "rectangle", "unit": "px", "x": 5, "y": 10, "width": 60, "height": 100},
+                    "measure": {"shape": "rectangle", "unit": "px", "x": 95, "y": 10, "width": 60, "height": 100}}],
+    "tolerances": {"step.height": {"nominal": 30.0, "lower": 29.0, "upper": 31.0, "unit": "um"}},
+}
+
+
+def _ran_on_cluster(cluster: Cluster, key_part: str) -> list[str]:
+    """The keys of the tasks containing ``key_part`` that a worker finished (the scheduler's recent transitions)."""
+    def finished(dask_scheduler) -> list[str]:
+        return sorted({str(t[0]) for t in dask_scheduler.transition_log if t[2] == "memory"})
+    return [key for key in cluster.client.run_on_scheduler(finished) if key_part in key]
+
+
+def test_a_programs_evaluation_and_a_job_evaluation_run_on_the_cluster(server, client, cluster):
+    client.put_program("step-on-cluster", PROGRAM)
+    run = client.wait(client.run_program("step-on-cluster", "c-1").id)
+    assert run.state == "succeeded", run.error
+    assert _ran_on_cluster(cluster, f"omm3d-evaluate_height_map-{run.id}-")  # the measurement stayed on the head
+    again = client.evaluate_job(run.id, PROGRAM["evaluation"], tolerances=PROGRAM["tolerances"])
+    assert _ran_on_cluster(cluster, f"omm3d-evaluate_height_map-evaluation-{run.id}-")
+    # The same numbers as this process's evaluation of the run's files, and as the run's own evaluation of the map
+    # it measured (the one depth.x3p keeps).
+    definition = ProgramDefinition.model_validate(PROGRAM)
+    here = evaluate_height_map(load_height_map(DataDir(server.data_dir), run.id), definition.evaluation,
+                               definition.tolerances)
+    assert [c.model_dump(mode="json") for c in again.characteristics] == here.characteristics
+    assert [c.model_dump(mode="json") for c in run.characteristics] == here.characteristics
+    assert again.verdict == run.verdict == here.verdict == "ok"
 
 
 def slow_steps(count: int, stopped_file: str | None = None, *, progress) -> str:

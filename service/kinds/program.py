@@ -16,6 +16,7 @@ from pydantic import BaseModel
 from api_schemas.jobs import BurstSpec, ProcessSpec, ProgramSpec
 from api_schemas.programs import ProgramDefinition
 from processing.x3p import read_x3p
+from service import executor
 from service.errors import ApiError
 from service.evaluations import evaluate_height_map, square_pixels, summary
 from service.files import write_json
@@ -125,7 +126,9 @@ def _evaluate(queue: "JobQueue", context: "JobContext", record: ProgramRecord, d
               spec: ProgramSpec, height_map: HeightMap | None) -> list[ResultRecord]:
     if height_map is None:
         raise ValueError("the measurement gave no height map")
-    outcome = evaluate_height_map(height_map, definition.evaluation, definition.tolerances)
+    # Through the seam like the measurement's processing: on a cluster a worker evaluates (the map travels inline).
+    outcome = executor.runner(queue, context)(evaluate_height_map, height_map, definition.evaluation,
+                                              definition.tolerances)
     verdict = outcome.verdict
     evaluation = {"verdict": verdict, "characteristics": outcome.characteristics}
     results = queue.data.results(context.id)

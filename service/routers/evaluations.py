@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, Path, Response
 from api_schemas import JobState
 from api_schemas.common import error_responses
 from api_schemas.evaluation import JobEvaluation, JobEvaluationCreate, JobEvaluationList
-from service import evaluations
+from service import evaluations, executor
 from service.deps import Service, operator, service, viewer
 from service.errors import ApiError
 from service.routers.jobs import job_or_404
@@ -25,13 +25,13 @@ def _resource(record: dict) -> JobEvaluation:
 
 @router.post("/{job_id}/evaluations", status_code=201, response_model=JobEvaluation,
              summary="Evaluate a finished job's height map again and keep the result",
-             responses=error_responses(401, 403, 404, 409, 422))
+             responses=error_responses(401, 403, 404, 409, 422, 503))
 def create_evaluation(job_id: str, body: JobEvaluationCreate, response: Response,
                       key: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> JobEvaluation:
     """Runs `evaluation` on the job's `depth.x3p` (with `uncertainty.tiff` where the job has one) as a program
     run would, judges `tolerances` (the verdict is null without any), and keeps it under the next number. 409 when
     the job has not succeeded or measured no height map; 422 naming the step when a step cannot run on this map
-    (a region outside it)."""
+    (a region outside it); 503 when the Dask cluster that processes (`[processing] address`) cannot run it."""
     job = job_or_404(svc, job_id)
     if job.state != JobState.succeeded.value:
         raise ApiError(409, f"job {job_id} has {job.state}, not succeeded: there is no height map to evaluate",
@@ -40,8 +40,11 @@ def create_evaluation(job_id: str, body: JobEvaluationCreate, response: Response
         height_map = evaluations.load_height_map(svc.data, job_id)
     except evaluations.NoHeightMap as exc:
         raise ApiError(409, str(exc), field="job_id") from None
+    run = executor.request_runner(svc.instrument.config.processing, f"evaluation-{job_id}")
     try:
-        outcome = evaluations.evaluate_height_map(height_map, body.evaluation, body.tolerances)
+        outcome = run(evaluations.evaluate_height_map, height_map, body.evaluation, body.tolerances)
+    except executor.ExecutorError as exc:
+        raise ApiError(503, f"the evaluation could not run: {exc}") from None
     except ValueError as exc:
         # The evaluation names the step as its own argument does ("steps[0].measure: ..."); the request's is
         # `evaluation`.
