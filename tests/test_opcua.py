@@ -41,6 +41,7 @@ from pydantic import ValidationError
 
 from drivers.config import OpcUaConfig
 from drivers.emulation import EmulatorServer, make_emulator
+from service.limits import DEFAULT_MAX_AUTH_FAILURES
 from service.opcua.certs import client_trust_list, server_certificate
 from service.opcua.model import HeadState, device_fault, vision_states
 from tests.test_api_programs import STEP_TOML, STEP_UM
@@ -508,6 +509,28 @@ def test_sessions_need_a_valid_key_and_the_key_file_is_private(head):
     certificate = x509.load_der_x509_certificate((folder / "server-cert.der").read_bytes())
     uris = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert "urn:omm3d:test-head" in uris.get_values_for_type(x509.UniformResourceIdentifier)
+
+
+def test_failed_logins_are_throttled_per_client_certificate(head, tmp_path):
+    """After the HTTP throttle's number of failed logins from one client certificate, even the right key is
+    refused from it (for the throttle's window); a client with another certificate is not held up."""
+    cert, key = _client_certificate(tmp_path)
+    guesser = {**head, "cert": cert, "key": key}
+
+    async def refused(password: str | None = None) -> None:
+        with pytest.raises(ua.UaStatusCodeError) as error:
+            async with session(guesser, "viewer", password=password):
+                pass
+        assert error.value.code == ua.StatusCodes.BadUserAccessDenied
+
+    async def flow() -> None:
+        for attempt in range(DEFAULT_MAX_AUTH_FAILURES):
+            await refused(f"omm3d_00000000_guess-{attempt}")
+        await refused()  # the viewer's valid key, from the throttled certificate
+        async with session(head, "viewer") as s:
+            assert await s.states() == ("Operational", "Ready")
+
+    asyncio.run(flow())
 
 
 def test_a_trust_list_admits_only_the_client_certificates_in_it(tmp_path):

@@ -12,6 +12,7 @@ task, and sets :data:`CALLER` there.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from contextvars import ContextVar
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ from asyncua import ua
 from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
 
 from service.auth import ROLES, AuthError, authenticate
+from service.limits import FailureThrottle
 from service.store import Store
 
 log = logging.getLogger("omm3d.opcua")
@@ -40,20 +42,35 @@ CALLER: ContextVar[KeyUser | None] = ContextVar("omm3d_opcua_caller", default=No
 
 
 class ApiKeyUserManager:
-    """asyncua's user manager: the password is an API key of ``store``."""
+    """asyncua's user manager: the password is an API key of ``store``.
 
-    def __init__(self, store: Store, *, allow_anonymous: bool) -> None:
+    Failed logins are throttled as over HTTP (:class:`service.limits.FailureThrottle`), but per client
+    application certificate rather than per address, which asyncua does not hand to the user manager: the
+    certificate is proven by the secure channel's signature, so a client cannot fail under another's. A client that
+    makes a new certificate for every attempt escapes it where ``client_certificates = "any"``; with a trust list it
+    cannot (docs/opcua.md)."""
+
+    def __init__(self, store: Store, *, allow_anonymous: bool, throttle: FailureThrottle | None = None) -> None:
         self.store = store
         self.allow_anonymous = allow_anonymous
+        self.throttle = throttle or FailureThrottle()
 
     def get_user(self, iserver: object, username: str | None = None, password: str | None = None,
-                 certificate: object = None) -> KeyUser | None:
+                 certificate: bytes | None = None) -> KeyUser | None:
         # Every session is an asyncua "User": its Admin role would allow adding and deleting nodes.
         if password is None:
             return KeyUser(role=UserRole.User, name="anonymous") if self.allow_anonymous else None
+        client = f"OPC UA client certificate {hashlib.sha1(certificate).hexdigest()}" if certificate else \
+            "OPC UA clients without a certificate"
+        wait_s = self.throttle.retry_after_s(client)
+        if wait_s:
+            log.warning("OPC UA session refused for user %r: %d failed logins of the %s within %g s; next attempt "
+                        "in %d s", username, self.throttle.max_failures, client, self.throttle.window_s, wait_s)
+            return None
         try:
             record = authenticate(self.store, password)
         except AuthError as exc:
+            self.throttle.failed(client)
             log.warning("OPC UA session refused for user %r: %s", username, exc)
             return None
         return KeyUser(role=UserRole.User, name=username or record.id, key_id=record.id, omm3d_role=record.role)
