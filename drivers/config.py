@@ -194,6 +194,9 @@ class ProcessingConfig(_Section):
                                                   "in the service's own process.")
     gpu: Literal["wait", "cpu"] = Field("wait", description="A GPU step when the cluster has no worker with "
                                                             "resources GPU=1: wait for one, or run it on a CPU worker.")
+    concurrency: int = Field(1, ge=1, le=64, description="Offline jobs (process, reprocess, programs on uploads) "
+                                                         "this instance runs at once, each claimed on its own; "
+                                                         "with an address, about the cluster's worker count.")
 
     @model_validator(mode="after")
     def _check(self) -> "ProcessingConfig":

@@ -1,8 +1,9 @@
 """The persistent job queue and its workers.
 
-Two worker threads take jobs from the store in submission order, each from its *lane*: the *hardware* worker runs
+Worker threads take jobs from the store in submission order, each from its *lane*: the *hardware* worker runs
 the jobs that need the instrument (one at a time: it holds :meth:`Instrument.session` while acquiring), the
-*offline* worker the jobs that only process stored data. What a job does is its kind's (:mod:`service.kinds`).
+*offline* workers (``[processing] concurrency``, one by default) the jobs that only process stored data. What a
+job does is its kind's (:mod:`service.kinds`).
 
 Several service instances may share one store (PostgreSQL): each runs the hardware jobs of the head it owns (one
 instance per head, :meth:`Store.claim_head`) and, if configured, offline jobs of any head. A heartbeat thread
@@ -155,7 +156,11 @@ class JobQueue:
         for job_id in self.interrupted_at_start:
             log.warning("job %s was running when its service instance stopped: now interrupted", job_id)
         for lane in self.lanes:
-            self._thread(self._work, lane, lane)
+            # One hardware worker (one instrument); the offline lane as many as [processing] concurrency says, each
+            # claiming its own jobs one at a time.
+            count = self.instrument.config.processing.concurrency if lane == "offline" else 1
+            for n in range(count):
+                self._thread(self._work, lane if count == 1 else f"{lane}-{n}", lane)
         self._thread(self._heartbeat, "heartbeat")
 
     def _thread(self, target: Callable, name: str, *args: object) -> None:

@@ -65,7 +65,7 @@ def cluster(tmp_path_factory):
 def server(tmp_path_factory, cluster):
     config = write_config(tmp_path_factory.mktemp("head") / "head.toml")
     with config.open("a", encoding="utf-8") as handle:
-        handle.write(f'[processing]\naddress = "{cluster.address}"\n')
+        handle.write(f'[processing]\naddress = "{cluster.address}"\nconcurrency = 2\n')
     proc = ServerProcess(tmp_path_factory.mktemp("data"), config).start()
     yield proc
     proc.stop()
@@ -107,6 +107,18 @@ def test_reprocess_on_the_cluster_is_bit_identical_to_in_process(server, client,
         np.testing.assert_array_equal(tifffile.imread(there / name), tifffile.imread(here / name), err_msg=name)
     for name in ("all_in_focus.png", "points.ply", "edges.ply"):
         assert (there / name).read_bytes() == (here / name).read_bytes(), name
+
+
+def test_two_offline_jobs_of_one_instance_run_at_once_on_two_workers(server, client, sweep, cluster):
+    # [processing] concurrency = 2: the instance claims two jobs (each on its own) and each step takes a worker.
+    ids = [client.submit({"kind": "reprocess", "job": sweep.id, "outputs": ["sff"]}).id for _ in range(4)]
+    jobs = [client.wait(job_id) for job_id in ids]
+    assert [job.state for job in jobs] == ["succeeded"] * 4, [job.error for job in jobs]
+    spans = sorted((job.started_at, job.finished_at) for job in jobs)
+    # With one offline worker thread each job starts after the one before it ended; here some overlap.
+    assert any(later[0] < earlier[1] for earlier, later in zip(spans, spans[1:])), spans
+    workers = {msg["worker"] for _, msg in cluster.client.get_events(TOPIC) if any(i in msg["key"] for i in ids)}
+    assert len(workers) == 2
 
 
 PROGRAM = {

@@ -82,6 +82,7 @@ def test_an_unreachable_scheduler_fails_the_step_naming_it(monkeypatch):
                                           "address (tcp://host:8786 or tls://host:8786)"),
     ('gpu = "gpu"', "processing.gpu: Input should be 'wait' or 'cpu'"),
     ('adress = "tcp://scheduler:8786"', "processing.adress: Extra inputs are not permitted"),
+    ("concurrency = 0", "processing.concurrency: Input should be greater than or equal to 1"),
 ])
 def test_processing_configuration_errors_name_the_key(tmp_path, section, error):
     path = tmp_path / "head.toml"
@@ -92,7 +93,8 @@ def test_processing_configuration_errors_name_the_key(tmp_path, section, error):
 
 
 def test_processing_configuration_defaults_and_a_cluster(tmp_path):
-    assert load_config(None).processing == ProcessingConfig(address=None, gpu="wait")
+    assert load_config(None).processing == ProcessingConfig(address=None, gpu="wait", concurrency=1)
     path = tmp_path / "head.toml"
-    path.write_text('[processing]\naddress = "tls://scheduler:8786"\ngpu = "cpu"\n', encoding="utf-8")
-    assert load_config(path).processing == ProcessingConfig(address="tls://scheduler:8786", gpu="cpu")
+    path.write_text('[processing]\naddress = "tls://scheduler:8786"\ngpu = "cpu"\nconcurrency = 4\n',
+                    encoding="utf-8")
+    assert load_config(path).processing == ProcessingConfig(address="tls://scheduler:8786", gpu="cpu", concurrency=4)
