@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, list[list[str]]] = {
     "sim": [["--repeats", "15", "--threads", "2"]],
     "focus": [["--write"]],
     "realtex": [["--write"]],
+    "realoptics": [["--write"]],
     "lightfield": [["--repeats", "3", "--threads", "2"]],
     "service": [["--repeat", "5"]],
     "superres": [["--threads", "2", "--repeat", "3", "--bursts", "10"]],
