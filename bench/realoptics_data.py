@@ -74,8 +74,13 @@ def fetch(requirement: str, prefix: str, cache: Path, sdist: bool) -> Path:
             with zipfile.ZipFile(archive) as zf:
                 zf.extractall(out, [m for m in zf.namelist() if m.startswith(prefix)])
         else:
+            # regular files copied by hand: tarfile's extraction filters need Python >= 3.11.4
             with tarfile.open(archive) as tf:
-                tf.extractall(out, [m for m in tf.getmembers() if m.name.startswith(prefix)], filter="data")
+                for member in tf.getmembers():
+                    if member.isfile() and member.name.startswith(prefix) and ".." not in Path(member.name).parts:
+                        target = out / member.name
+                        target.parent.mkdir(parents=True, exist_ok=True)
+                        target.write_bytes(tf.extractfile(member).read())
         if not out.is_dir():
             raise RuntimeError(f"{archive.name} holds nothing under {prefix}")
         (out / "complete").write_text(requirement)
