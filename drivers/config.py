@@ -21,6 +21,7 @@ Unknown keys are errors (a misspelt ``baudrate`` must not silently fall back to 
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Literal
@@ -165,6 +166,50 @@ class RetentionConfig(_Section):
                                                                "keeps them.")
 
 
+class StorageConfig(_Section):
+    """Where raw data, uploads and results are kept for other machines (:mod:`service.storage`): the data
+    directory only (the default), or also an object store of record that other instances and workers read."""
+
+    url: str | None = Field(None, description="s3://BUCKET/PREFIX (S3 or an S3-compatible store) or file:///DIR "
+                                              "(a directory, e.g. a mount); None: the data directory alone. No "
+                                              "credentials here (GET /config shows it): AWS_ACCESS_KEY_ID and "
+                                              "AWS_SECRET_ACCESS_KEY, or a credentials file "
+                                              "(AWS_SHARED_CREDENTIALS_FILE).")
+    endpoint_url: str | None = Field(None, description="http(s)://HOST[:PORT] of an S3-compatible store (MinIO, "
+                                                       "SeaweedFS, Ceph); None: AWS S3.")
+    region: str | None = Field(None, description="The bucket's region; None: the environment's (AWS_REGION).")
+    profile: str | None = Field(None, description="The profile of the credentials file to use; None: default.")
+
+    @model_validator(mode="after")
+    def _check(self) -> "StorageConfig":
+        if self.url is None:
+            if self.endpoint_url or self.region or self.profile:
+                raise ValueError("storage.url: endpoint_url, region and profile need an s3:// url")
+            return self
+        scheme, sep, rest = self.url.partition("://")
+        if scheme == "file" and sep:
+            if not rest.startswith("/") or "/../" in f"{rest}/":
+                raise ValueError(f"storage.url: {self.url!r} is not file:///ABSOLUTE/DIRECTORY")
+            if self.endpoint_url or self.region or self.profile:
+                raise ValueError("storage.url: endpoint_url, region and profile are for an s3:// url only")
+            return self
+        if scheme != "s3" or not sep:
+            raise ValueError(f"storage.url: {self.url!r} is neither s3://BUCKET/PREFIX nor file:///DIRECTORY")
+        bucket, _, prefix = rest.partition("/")
+        if "@" in bucket or ":" in bucket:
+            raise ValueError("storage.url: no credentials in the URL (the configuration is readable over the "
+                             "API); use AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY or a credentials file")
+        if not re.fullmatch(r"[a-z0-9][a-z0-9.-]{1,61}[a-z0-9]", bucket):
+            raise ValueError(f"storage.url: {bucket!r} is not a bucket name (3-63 lower-case letters, digits, dots, "
+                             "hyphens)")
+        if prefix.strip("/") and any(part in ("", ".", "..") for part in prefix.strip("/").split("/")):
+            raise ValueError(f"storage.url: the prefix {prefix!r} has an empty, '.' or '..' part")
+        if self.endpoint_url is not None and not re.fullmatch(r"https?://[^/@\s]+/?", self.endpoint_url):
+            raise ValueError(f"storage.endpoint_url: {self.endpoint_url!r} is not http(s)://HOST[:PORT] (no path, "
+                             "no credentials)")
+        return self
+
+
 class SimulatorConfig(_Section):
     """The simulated instrument: what is under the lens and how the machine shakes. Used by simulated backends."""
 
@@ -244,6 +289,7 @@ class InstrumentConfig(_Section):
     jobstore: JobStoreConfig = JobStoreConfig()
     processing: ProcessingConfig = ProcessingConfig()
     retention: RetentionConfig = RetentionConfig()
+    storage: StorageConfig = StorageConfig()
 
 
 class ConfigError(ValueError):

@@ -60,7 +60,7 @@ def create_app(instrument: Instrument, data_dir: str | Path, *,
     ``http_url`` is where the HTTP API is served, for the file URLs the OPC UA server hands out (docs/opcua.md)."""
     jobstore = instrument.config.jobstore
     store = Store.configured(data_dir, jobstore)
-    data = DataDir(data_dir)
+    data = DataDir(data_dir, instrument.config.storage)
     bus = EventBus()
     job_queue = JobQueue(store, data, instrument, bus, lanes=configured_lanes(jobstore), lease_s=jobstore.lease_s)
     retention_timer = retention.RetentionTimer(store, data, instrument.config.retention)

@@ -412,8 +412,8 @@ def _retention(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     store = Store.configured(args.data_dir, config.jobstore)
     try:
-        report = retention.apply(store, DataDir(args.data_dir), config.retention, dry_run=args.dry_run,
-                                 actor=CLI)
+        report = retention.apply(store, DataDir(args.data_dir, config.storage), config.retention,
+                                 dry_run=args.dry_run, actor=CLI)
     finally:
         store.close()
     verb = "would delete" if args.dry_run else "deleted"

@@ -21,6 +21,7 @@ import os
 import re
 from pathlib import Path
 
+from drivers.config import StorageConfig
 from processing.export import atomic_path  # one atomic write for the service's files and the results
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
@@ -74,10 +75,12 @@ def lock_data_dir(root: str | Path) -> int:
 
 
 class DataDir:
-    """Paths inside the data directory."""
+    """Paths inside the data directory, and the ``[storage]`` object store of record beside it (whose
+    configuration it carries for :mod:`service.storage`; by default none: the data directory is the only copy)."""
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, storage: StorageConfig | None = None) -> None:
         self.root = Path(root)
+        self.storage = storage or StorageConfig()
         (self.root / "jobs").mkdir(parents=True, exist_ok=True)
         (self.root / "uploads").mkdir(parents=True, exist_ok=True)
 

@@ -26,6 +26,7 @@ from pydantic import TypeAdapter
 from api_schemas import JobSpec
 from drivers.config import JobStoreConfig
 from drivers.instrument import Instrument
+from service import storage
 from service.acquire import JobCancelled
 from service.calibrations import MlaCalibrations
 from service.diskspace import disk_full_message, is_disk_full, release_reserve
@@ -57,6 +58,7 @@ class JobContext:
         self.job = job
         self._queue = job_queue
         self.cancel_requested = threading.Event()
+        self._published = False
         self.evaluate: Callable[[HeightMap | None], list[ResultRecord]] | None = None
         """Set by a kind that evaluates what another kind measured (a program): called with the height map
         before the job succeeds, returns the files it wrote; its ``ValueError`` fails the job."""
@@ -97,13 +99,29 @@ class JobContext:
                 results = [*results, *self.evaluate(height_map)]
             except ValueError as exc:
                 error = f"evaluation failed: {exc}"
+        stored = self._publish()  # before the results are listed: no instance lists what the store has not got
+        if stored is not None:
+            self.finish("failed", stored)
+            return
         for result in results:
             self._queue.store.add_result(result)
         self.finish("succeeded" if error is None else "failed", error)
 
+    def _publish(self) -> str | None:
+        """The job's files to the ``[storage]`` object store, once (:func:`service.storage.publish_job`): the
+        failure, saying that the data directory keeps them, or ``None``."""
+        if self._published:
+            return None
+        self._published = True
+        failed = storage.publish_job(self._queue.data, self.id)
+        return None if failed is None else f"{failed}; raw data and results are kept in the data directory"
+
     def finish(self, state: str, error: str | None = None) -> None:
         if state == "cancelled" and self._queue.stopping and not self.cancel_requested.is_set():
             state, error = "interrupted", "the service was stopped while the job was running; raw data is kept"
+        stored = self._publish()  # what a failed or cancelled job acquired is reprocessed from the store too
+        if stored is not None:
+            error = f"{error}; {stored}" if error else stored
         if state == "succeeded":
             self.progress("done", self.job.total or 0, self.job.total or 0, 1.0)
         record = self._queue.store.finish(self.id, state, error)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from drivers.config import RetentionConfig
+from service import storage
 from service.files import DataDir
 from service.store import SYSTEM, StillActive, Store
 
@@ -48,11 +49,13 @@ def _size(path: Path) -> int:
     return total
 
 
-def _remove(path: Path, dry_run: bool = False) -> int:
-    """Delete the tree at ``path``; returns the bytes it held."""
+def _remove(path: Path, data: DataDir, prefix: str, under: str = "", dry_run: bool = False) -> int:
+    """Delete the tree at ``path`` and the objects of the set ``prefix`` (those under ``under``) in the store of
+    record; returns the bytes the tree held."""
     freed = _size(path)
     if not dry_run:
         shutil.rmtree(path, ignore_errors=True)
+        storage.delete_set(data, prefix, under)
     return freed
 
 
@@ -61,14 +64,14 @@ def delete_job(store: Store, data: DataDir, job_id: str, actor: str) -> int | No
     ``None`` if there is no such job; :class:`service.store.StillActive` if it is still needed."""
     if store.delete_job(job_id, actor) is None:
         return None
-    return _remove(data.job(job_id))
+    return _remove(data.job(job_id), data, storage.job_prefix(job_id))
 
 
 def delete_upload(store: Store, data: DataDir, upload_id: str, actor: str) -> int | None:
     """As :func:`delete_job` for an upload."""
     if store.delete_upload(upload_id, actor) is None:
         return None
-    return _remove(data.upload(upload_id))
+    return _remove(data.upload(upload_id), data, storage.upload_prefix(upload_id))
 
 
 @dataclass
@@ -99,9 +102,10 @@ def apply(store: Store, data: DataDir, policy: RetentionConfig, *, now: float | 
     detail = f"retention: older than {policy.keep_days:g} days" if policy.keep_days else ""
     if policy.keep_days is not None:
         before = now - policy.keep_days * DAY_S
-        for ids, delete, path, kept in ((store.finished_before(before), store.delete_job, data.job, report.jobs),
-                                        (store.uploaded_before(before), store.delete_upload, data.upload,
-                                         report.uploads)):
+        for ids, delete, path, prefix, kept in (
+                (store.finished_before(before), store.delete_job, data.job, storage.job_prefix, report.jobs),
+                (store.uploaded_before(before), store.delete_upload, data.upload, storage.upload_prefix,
+                 report.uploads)):
             for ident in ids:
                 try:
                     delete(ident, actor, detail, dry_run=dry_run)
@@ -109,7 +113,7 @@ def apply(store: Store, data: DataDir, policy: RetentionConfig, *, now: float | 
                     report.skipped.append(ident)
                     continue
                 kept.append(ident)
-                report.freed_bytes += _remove(path(ident), dry_run)
+                report.freed_bytes += _remove(path(ident), data, prefix(ident), dry_run=dry_run)
     if policy.keep_raw_days is not None:
         for job_id in store.finished_before(now - policy.keep_raw_days * DAY_S):
             raw = data.raw(job_id)
@@ -121,7 +125,7 @@ def apply(store: Store, data: DataDir, policy: RetentionConfig, *, now: float | 
                 report.skipped.append(job_id)
                 continue
             report.raw.append(job_id)
-            report.freed_bytes += _remove(raw, dry_run)
+            report.freed_bytes += _remove(raw, data, storage.job_prefix(job_id), "raw/", dry_run)
     if not dry_run and (report.jobs or report.uploads or report.raw):
         store.record(actor, "retention.run", None, f"{len(report.jobs)} jobs, {len(report.uploads)} uploads, "
                                                    f"raw data of {len(report.raw)} jobs; {report.freed_bytes} bytes")

@@ -11,9 +11,9 @@ from fastapi.responses import FileResponse, StreamingResponse
 from pydantic import BaseModel
 
 from api_schemas import Job, JobPage, JobSpec, JobState, ResultFile, ResultList
-from api_schemas.common import error_responses
+from api_schemas.common import ErrorResponse, error_responses
 from api_schemas.jobs import CaptureSettings, ProgramRef
-from service import retention
+from service import retention, storage
 from service.deps import Service, admin, operator, service, viewer
 from service.errors import ApiError
 from service.files import safe_name
@@ -23,6 +23,10 @@ from service.store import JobRecord, KeyRecord, StillActive, utc
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
+STORE_FAILED = {502: {"model": ErrorResponse, "description": "The `[storage]` object store failed or holds a "
+                                                            "wrong object: unreachable, the object missing, or its "
+                                                            "bytes not matching the recorded SHA-256 (`detail` names "
+                                                            "the store or the object)."}}
 KEEPALIVE_S = 15.0
 MAX_OFFSET = 2**31 - 1
 """Largest ``offset`` of a job list: SQLite overflows past 2**63 - 1, and no instrument keeps 2**31 jobs."""
@@ -102,7 +106,7 @@ IdempotencyKey = Annotated[str | None, Header(
 
 
 @router.post("", status_code=202, response_model=Job, summary="Submit a job",
-             responses=error_responses(401, 403, 409, 422))
+             responses={**error_responses(401, 403, 409, 422), **STORE_FAILED})
 def submit(
     response: Response,
     spec: Annotated[JobSpec, Body(openapi_examples=_EXAMPLES)],
@@ -226,8 +230,11 @@ def results(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(
 
 @router.get("/{job_id}/results/{name}", summary="Download one result file",
             responses={200: {"content": {"application/octet-stream": {}},
-                             "description": "The file; `ETag` is its SHA-256."},
-                       **error_responses(401, 404, 422)})
+                             "description": "The file; `ETag` is its SHA-256, checked before it is sent."},
+                       **error_responses(401, 404, 422), **STORE_FAILED,
+                       500: {"model": ErrorResponse, "description": "The data directory's copy does not match its "
+                                                                    "recorded SHA-256 and there is no object store "
+                                                                    "to take it from."}})
 def download(job_id: str, name: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> FileResponse:
     job_or_404(svc, job_id)
     try:
@@ -237,5 +244,10 @@ def download(job_id: str, name: str, _: KeyRecord = Depends(viewer), svc: Servic
     found = {r.name: r for r in svc.store.results(job_id)}.get(name)
     if found is None:
         raise ApiError(404, f"job {job_id} has no result {name!r}", field="name")
-    return FileResponse(svc.data.result(job_id, name), media_type=found.media_type, filename=name,
-                        headers={"ETag": f'"{found.sha256}"'})
+    # Checked before the first byte goes out, so a wrong file is an error answer, never a 200 with wrong bytes; a
+    # file that is only in the store (another instance's job, or the local copy removed) is fetched first.
+    try:
+        path = storage.local_copy(svc.data, f"{storage.job_prefix(job_id)}/results/{name}", found.sha256)
+    except storage.StorageError as exc:
+        raise ApiError(500 if svc.data.storage.url is None else 502, str(exc), field="name") from None
+    return FileResponse(path, media_type=found.media_type, filename=name, headers={"ETag": f'"{found.sha256}"'})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import os
@@ -13,12 +14,12 @@ from fastapi import APIRouter, Depends, Response, UploadFile
 
 from api_schemas import Upload
 from api_schemas.common import error_responses
-from service import retention
+from service import retention, storage
 from service.deps import Service, admin, operator, service, viewer
 from service.errors import ApiError
 from service.files import write_json
 from service.stacks import HEIGHT_MAP_FORMATS, StackTooLarge, inspect_isolated
-from service.routers.jobs import deleted
+from service.routers.jobs import STORE_FAILED, deleted
 from service.store import KeyRecord, UploadRecord, new_id, utc
 
 router = APIRouter(prefix="/uploads", tags=["uploads"])
@@ -26,10 +27,23 @@ _CHUNK = 1 << 20
 _SPACING = "spacing.json"  # a height map's pixel spacing, which the upload record has no column for
 
 
+def _spacing(svc: Service, upload_id: str) -> bytes:
+    """The height map's ``spacing.json``: the local copy, or the store's (an upload made on another instance)."""
+    local = svc.data.upload(upload_id) / _SPACING
+    store = storage.store_for(svc.data.storage)
+    if store is None or local.exists():
+        return local.read_bytes()
+    prefix = storage.upload_prefix(upload_id)
+    try:
+        return store.read(f"{prefix}/{_SPACING}", store.manifest(prefix)[_SPACING]["sha256"])
+    except (storage.StorageError, KeyError) as exc:
+        raise ApiError(502, f"the spacing of height map {upload_id}: {exc}", field="upload_id") from None
+
+
 def _resource(record: UploadRecord, svc: Service) -> Upload:
     px_um = py_um = None
     if record.format in HEIGHT_MAP_FORMATS:
-        spacing = json.loads((svc.data.upload(record.id) / _SPACING).read_text(encoding="utf-8"))
+        spacing = json.loads(_spacing(svc, record.id))
         px_um, py_um = spacing["px_um"], spacing["py_um"]
     return Upload(id=record.id, filename=record.filename, format=record.format, size_bytes=record.size_bytes,
                   sha256=record.sha256, shape=record.shape, dtype=record.dtype, px_um=px_um, py_um=py_um,
@@ -37,7 +51,7 @@ def _resource(record: UploadRecord, svc: Service) -> Upload:
 
 
 @router.post("", status_code=201, response_model=Upload, summary="Upload a focus stack or a height map",
-             responses=error_responses(400, 401, 403, 411, 413, 422))
+             responses={**error_responses(400, 401, 403, 411, 413, 422), **STORE_FAILED})
 async def upload(file: UploadFile, _: KeyRecord = Depends(operator),
                  svc: Service = Depends(service)) -> Upload:
     """Multipart with one part `file`: a focus stack — a multi-page TIFF or a `.npy` array, (K, H, W) of uint8,
@@ -60,6 +74,7 @@ async def upload(file: UploadFile, _: KeyRecord = Depends(operator),
         if spacing is not None:
             write_json(target_dir / _SPACING, {"px_um": spacing[0], "py_um": spacing[1]})
         os.replace(tmp, svc.data.upload_stack(upload_id, fmt))
+        await asyncio.to_thread(_publish, svc, upload_id)
     except BaseException:
         shutil.rmtree(target_dir, ignore_errors=True)
         raise
@@ -67,6 +82,18 @@ async def upload(file: UploadFile, _: KeyRecord = Depends(operator),
                           shape=shape, dtype=dtype, created_at=time.time())
     svc.store.add_upload(record)
     return _resource(record, svc)
+
+
+def _publish(svc: Service, upload_id: str) -> None:
+    """The upload to the ``[storage]`` object store before its record exists: a record never names an upload that
+    other instances cannot read. 502 naming the store when it fails (the upload is refused)."""
+    store = storage.store_for(svc.data.storage)
+    if store is None:
+        return
+    try:
+        store.publish(svc.data.root, storage.upload_prefix(upload_id))
+    except storage.StorageError as exc:
+        raise ApiError(502, str(exc), field="file") from None
 
 
 async def _receive(file: UploadFile, path: Path) -> tuple[int, str]:
@@ -82,7 +109,8 @@ async def _receive(file: UploadFile, path: Path) -> tuple[int, str]:
     return size, digest.hexdigest()
 
 
-@router.get("/{upload_id}", response_model=Upload, summary="One upload", responses=error_responses(401, 404))
+@router.get("/{upload_id}", response_model=Upload, summary="One upload",
+            responses={**error_responses(401, 404), **STORE_FAILED})
 def get_upload(upload_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> Upload:
     record = svc.store.upload(upload_id)
     if record is None:
