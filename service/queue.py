@@ -209,7 +209,8 @@ class JobQueue:
         if context is not None:
             context.cancel_requested.set()
             return self.store.job(job_id)
-        job = self.store.finish(job_id, "cancelled", "cancelled before it started", from_states=("queued",))
+        job = self.store.finish(job_id, "cancelled", "cancelled before it started", from_states=("queued",),
+                                as_owner=True)
         if job.state == "running":  # on another instance (or claimed here just now): the heartbeat passes it on
             return self.store.request_cancel(job_id)
         self.publish(job_id, "state", job.error)

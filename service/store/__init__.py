@@ -397,11 +397,15 @@ class Store:
             db.run("set_job", "warnings", job_id=job_id, v_warnings=json.dumps(warnings))
 
     def finish(self, job_id: str, state: str, error: str | None = None,
-               from_states: tuple[str, ...] = ACTIVE_STATES) -> JobRecord:
-        """Move a job in one of ``from_states`` to a final state. A job already finished keeps its first outcome."""
+               from_states: tuple[str, ...] = ACTIVE_STATES, *, as_owner: bool = False) -> JobRecord:
+        """Move a job in one of ``from_states`` to a final state. A job already finished keeps its first outcome.
+
+        ``as_owner``: this instance becomes the job's owner too, for a queued job it ends itself (a cancel): the
+        other instances then relay that end to their event streams (:meth:`remote_jobs`) as they relay the ends
+        of the jobs it runs."""
         with self._transaction() as db:
-            db.run("finish", len(from_states), job_id=job_id, to_state=state, error_=error, now_s=time.time(),
-                   **queries.numbered("from", list(from_states)))
+            db.run("finish", len(from_states), as_owner, job_id=job_id, to_state=state, error_=error,
+                   now_s=time.time(), owner=self.instance, **queries.numbered("from", list(from_states)))
             return db.job(job_id)
 
     def request_cancel(self, job_id: str) -> JobRecord:

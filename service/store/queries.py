@@ -107,9 +107,11 @@ def _claim(dialect: sa.Dialect, n_kinds: int | None, head: bool) -> sa.Executabl
         cancel_requested=0).returning(*jobs.c)
 
 
-def _finish(dialect: sa.Dialect, n_states: int) -> sa.Executable:
-    return jobs.update().where(jobs.c.id == _p("job_id"), one_of(jobs.c.state, "from", n_states)).values(
-        state=_p("to_state"), error=_p("error_"), finished_at=_p("now_s"))
+def _finish(dialect: sa.Dialect, n_states: int, as_owner: bool = False) -> sa.Executable:
+    values = {"state": _p("to_state"), "error": _p("error_"), "finished_at": _p("now_s")}
+    if as_owner:
+        values["owner"] = _p("owner")
+    return jobs.update().where(jobs.c.id == _p("job_id"), one_of(jobs.c.state, "from", n_states)).values(values)
 
 
 def _request_cancel(dialect: sa.Dialect) -> sa.Executable:
