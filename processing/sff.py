@@ -47,6 +47,12 @@ MAX_SLICES = int(np.iinfo(np.uint16).max)
 # The coarse scale of the multi-scale aggregation: focus averaged over 4 x 4 cells and a 3 x 3 box on that grid
 # (about 17 px square with the 5 px window), for points whose own window holds too little texture.
 COARSE_FACTOR = 4
+# The third and fourth scales: the whole dense pipeline once more on the slices area-averaged 2 x 2 (its focus
+# window and coarse cells about 10 and 34 px of the frame), for points that neither of the first two measured. A
+# smooth texture's contrast lies at low spatial frequencies, where the half-resolution Sobel sees it against half
+# the noise. Only for frames whose half holds a coarse grid of at least 8 cells a side.
+HALF_FACTOR = 2
+_MIN_HALF_PX = 8 * COARSE_FACTOR
 
 # Focus values are floored here before the logarithm of the Gaussian fit: a perfectly flat, noiseless region has
 # a focus of exactly 0, whose log would turn the fit into inf - inf.
@@ -327,7 +333,7 @@ class FocusResult:
     options
         The options used, including defaults, so the result documents itself; ``max_uncertainty_um`` is the
         limit applied (µm) and ``scale_counts`` counts the points per ``scale`` (``fine``, ``coarse``,
-        ``invalid``).
+        ``half``, ``half_coarse``, ``invalid``).
     aggregation
         With ``aggregation='afva'``: the AFVA run's training and inference times (s), device, training crop and
         tile count and final loss (see :class:`processing.afva.AfvaResult`); empty for box aggregation.
@@ -337,7 +343,8 @@ class FocusResult:
         with AFVA aggregation it is the box focus curve's).
     scale
         (H, W) uint8, how each point was measured: 0 from its own focus window, 1 on the coarse grid (its
-        window too weak, its 17 px neighbourhood not), 255 invalid.
+        window too weak, its 17 px neighbourhood not), 2 and 3 by the same pipeline on the slices reduced 2 x 2
+        (its 10 px window and its 34 px coarse cells, where the first two could not), 255 invalid.
     rejection
         (H, W) uint8, why a point has no height: 0 where it has one, else the code of the first decision that
         rejected it (``REJECTION_CODES``; :func:`rejection_counts` counts them by name).
@@ -436,6 +443,8 @@ class FocusAccumulator:
     >>> result = acc.result()               # doctest: +SKIP
     """
 
+    _scales = True  # with the half-resolution scales
+
     def __init__(self, *, edges: bool = False, edge_window: int = 3, **options: Any) -> None:
         self.options = _check_options(options)
         self.edges = bool(edges)
@@ -450,6 +459,9 @@ class FocusAccumulator:
         self._noise = SensorNoise()
         # AFVA's network takes the whole stack, so with it the accumulator keeps every slice.
         self._slices: list[np.ndarray] | None = [] if self.options["aggregation"] == "afva" else None
+        # the half-resolution scales (box aggregation: they measure what the finer scales could not, whatever
+        # aggregated those), fed by add only
+        self._half = _HalfScale(dict(self.options, aggregation="box")) if self._scales else None
 
     @property
     def z_um(self) -> np.ndarray:
@@ -508,16 +520,22 @@ class FocusAccumulator:
                              f"{getattr(score, 'dtype', type(score).__name__)} {getattr(score, 'shape', '')}")
         if not np.isfinite(score).all():
             raise ValueError("score must be finite")
-        self._fold(image, float(z_um), (score, None, coarse_focus(score, COARSE_FACTOR)))
+        self._fold(image, float(z_um), (score, None, coarse_focus(score, COARSE_FACTOR), None))
 
-    def _measure(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        """Focus of one slice for the dense tracker, with ``edges`` the raw Sobel energy, and the dense focus on
-        the coarse grid (thread-safe)."""
+    def _measure(self, image: np.ndarray) -> tuple:
+        """Focus of one slice for the dense tracker, with ``edges`` the raw Sobel energy, the dense focus on
+        the coarse grid, and the slice reduced for the half-resolution scales with its own focus, or None
+        (thread-safe)."""
         dense = focus_measure(image, self.options["measure"], self.options["window"])
         edge = focus_measure(image, "tenengrad", self.edge_window) if self.edges else None
-        return dense, edge, coarse_focus(dense, COARSE_FACTOR)
+        half = None
+        if self._half is not None and min(image.shape) >= HALF_FACTOR * _MIN_HALF_PX:
+            small = cv2.resize(image, (image.shape[1] // HALF_FACTOR, image.shape[0] // HALF_FACTOR),
+                               interpolation=cv2.INTER_AREA)
+            half = (small, self._half._measure(small))
+        return dense, edge, coarse_focus(dense, COARSE_FACTOR), half
 
-    def _fold(self, image: np.ndarray, z: float, scores: tuple[np.ndarray, np.ndarray | None]) -> None:
+    def _fold(self, image: np.ndarray, z: float, scores: tuple) -> None:
         if self._shape is None:
             self._shape, self._dtype = image.shape, image.dtype
             self._dense = _PeakTracker(image.shape, self.options["interp_step"], image.dtype, keep_sum=True)
@@ -529,6 +547,8 @@ class FocusAccumulator:
                 self._image_sum = np.zeros(image.shape, np.float64)  # exact for integer images
         self._dense.add(scores[0], image)
         self._coarse.add(scores[2], None)
+        if scores[3] is not None:
+            self._half._fold(scores[3][0], z, scores[3][1])
         self._noise.add(image)
         if self.edges:
             self._edge.add(scores[1], None)
@@ -614,14 +634,37 @@ class FocusAccumulator:
             depth = np.where(valid, raw, np.nan).astype(np.float32, copy=False)
         final = np.isfinite(depth)
         scale[~final] = 255
+        if self._half is not None and self._half.count == self.count:
+            self._fill_from_half(depth, sigma, scale, rejection)
+            final = np.isfinite(depth)
         used = dict(opts, max_uncertainty_um=limit,
-                    scale_counts=dict(fine=int(np.count_nonzero(scale == 0)),
-                                      coarse=int(np.count_nonzero(scale == 1)),
-                                      invalid=int(np.count_nonzero(scale == 255))))
+                    scale_counts={name: int(np.count_nonzero(scale == code)) for name, code in
+                                  (("fine", 0), ("coarse", 1), ("half", 2), ("half_coarse", 3), ("invalid", 255))})
         return FocusResult(depth_um=depth, confidence=conf, all_in_focus=aif.astype(np.float32, copy=False),
                            index=tr.index.copy(), depth_raw_um=depth_raw, outliers=outliers, options=used,
                            aggregation=info, uncertainty_um=np.where(final, sigma, np.float32(np.nan)),
                            scale=scale, rejection=rejection)
+
+    def _fill_from_half(self, depth: np.ndarray, sigma: np.ndarray, scale: np.ndarray, rejection: np.ndarray) -> None:
+        """Give the points that the finer scales found too weak or too uncertain (not those out of range, off the
+        surface or at a jump) the half-resolution pipeline's height and uncertainty, where it measured them: linear
+        between its points, only where all four are valid. In place."""
+        weak = np.isin(rejection, _HALF_FILLS)
+        if not weak.any():
+            return
+        half = self._half.result()
+        ok = cv2.erode(half.valid.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+        shape = depth.shape[::-1]
+        up_sigma = cv2.resize(np.where(ok, half.uncertainty_um, np.inf).astype(np.float32, copy=False), shape,
+                              interpolation=cv2.INTER_NEAREST)
+        fill = weak & np.isfinite(up_sigma)
+        # every half-resolution point that a filled point's interpolation reaches is valid (ok is eroded)
+        up = cv2.resize(np.where(half.valid, half.depth_um, 0).astype(np.float32, copy=False), shape,
+                        interpolation=cv2.INTER_LINEAR)
+        depth[fill] = up[fill]
+        sigma[fill] = up_sigma[fill]
+        scale[fill] = cv2.resize(half.scale, shape, interpolation=cv2.INTER_NEAREST)[fill] + np.uint8(2)
+        rejection[fill] = REJECTION["valid"]
 
     def _peak(self, tr: _PeakTracker, z: np.ndarray, noise_var: np.ndarray, factor: int,
               other_wrong: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -650,6 +693,21 @@ class FocusAccumulator:
         info = dict(method="afva", train_s=res.train_s, infer_s=res.infer_s, device=res.device,
                     crop_px=list(res.crop_px), tiles=res.tiles, final_loss=res.losses[-1], **res.options)
         return tr, info
+
+
+class _HalfScale(FocusAccumulator):
+    """The dense pipeline on slices reduced ``HALF_FACTOR`` times, nested in a :class:`FocusAccumulator` (which
+    feeds it the reduced slices and their focus); it has no half scale of its own."""
+
+    _scales = False
+
+    def __init__(self, options: dict[str, Any]) -> None:
+        super().__init__(**options)
+
+
+# the rejections a coarser scale may overturn: too little evidence at the finer ones
+_HALF_FILLS = np.array([REJECTION[name] for name in ("no_contrast", "multimodal", "unconfirmed")],
+                       np.uint8)
 
 
 def _refine(raw: np.ndarray, conf: np.ndarray, valid: np.ndarray, aif: np.ndarray, dtype: np.dtype, dz_um: float,

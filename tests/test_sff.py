@@ -222,11 +222,13 @@ def test_accumulator_memory_does_not_grow_with_the_number_of_slices():
     (sweep8, finish8), (sweep40, finish40) = peaks(8), peaks(40)
     assert sweep40 < 1.05 * sweep8
     # the state: best, neighbours, index, three intensity frames, sum, and the coarse scale's tracker (with its
-    # runner-up) on a 4x coarser grid (about 1/2 frame); measured 10.6 frames
-    assert sweep40 < 12 * float_frame
+    # runner-up) on a 4x coarser grid (about 1/2 frame), plus the same on the half-resolution slices (a quarter
+    # of it); measured 12.8 frames
+    assert sweep40 < 14 * float_frame
     assert finish40 < 1.25 * finish8
-    # frame-sized temporaries of the fit, the uncertainty and the refinement, not K of them (measured 40.1)
-    assert finish40 < 46 * float_frame
+    # frame-sized temporaries of the fit, the uncertainty and the refinement, not K of them (measured 43.9: the
+    # half-resolution pipeline's finish runs while the full one's maps are held)
+    assert finish40 < 48 * float_frame
 
 
 def test_textureless_points_get_low_confidence_and_no_height():

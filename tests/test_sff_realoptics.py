@@ -32,8 +32,8 @@ def test_uncertainty_follows_texture_and_depth_order_on_a_real_bracket(bracket):
     assert [v for v, _ in quintiles] == sorted(v for v, _ in quintiles)
     assert quintiles[4][1] < 0.8 * quintiles[1][1]
     # Three frames: a point's own curve is located only when it is sharpest in the middle frame; one that peaks at
-    # an end is out of range (26 % measured) or, where its 17 px coarse cell peaks inside, takes the cell's height.
-    assert np.all(res.scale[res.valid & (res.index != 1)] == 1)
+    # an end is out of range (26 % measured) or, where a coarser scale's curve peaks inside, takes that height.
+    assert np.all(res.scale[res.valid & (res.index != 1)] >= 1)
     assert 0.15 < np.mean(res.rejection == REJECTION["out_of_range"]) < 0.4
     # Depth order: the foreground (bottom sixth of the image) is in focus nearer (a smaller frame number) than the
     # mountains (top third), and the far frame wins more often at the top (measured heights 0.88 against 1.01 and

@@ -91,16 +91,19 @@ def test_uncertainty_is_calibrated_on_a_held_out_real_photo_scene():
     valid = res.valid
     err = np.abs(res.depth_um - sw.height_um)[valid]
     within = np.mean(err <= 2 * res.uncertainty_um[valid])
-    # Seeds 0-4 measured 0.970-0.978 (spread 0.004); the band is the 90-98 % goal widened by the
-    # measured spread twice over on the upper side, and 5 spreads below the lowest seed.
+    # Seeds 0-4 measured 0.973-0.983 (spread 0.01); the band is the 90-98 % goal with its top widened by
+    # that spread, and twice the spread below the lowest seed.
     assert 0.95 <= within <= 0.99
-    assert valid.mean() > 0.45  # measured 0.490-0.496: the smooth margins of the page have no texture
+    # measured 0.582-0.592 (0.490-0.496 before the half-resolution scales): the page's smooth margins have no
+    # texture at any scale
+    assert valid.mean() > 0.55
     assert np.mean(err > 2 * DZ_UM) < 0.005
     # NaN exactly where there is no height; the scale map says how each point was measured
     np.testing.assert_array_equal(np.isfinite(res.uncertainty_um), valid)
     counts = res.options["scale_counts"]
-    assert counts["fine"] == np.count_nonzero(res.scale == 0) and counts["coarse"] == np.count_nonzero(res.scale == 1)
-    assert counts["fine"] + counts["coarse"] == valid.sum() and counts["coarse"] > 0
+    for name, code in (("fine", 0), ("coarse", 1), ("half", 2), ("half_coarse", 3), ("invalid", 255)):
+        assert counts[name] == np.count_nonzero(res.scale == code)
+    assert counts["invalid"] == (~valid).sum() and counts["coarse"] > 0 and counts["half_coarse"] > 0
 
 
 def test_edge_heights_on_a_held_out_step_have_few_gross_errors():
