@@ -196,15 +196,20 @@ class ObjectStore:
                 continue  # atomic_path's .tmp-* files, an upload's .stack.part: not (yet) data
             manifest[name] = {"size": path.stat().st_size, "sha256": sha256_of(path)}
             self.put(f"{prefix}/{name}", path)
-        self.write(f"{prefix}/{MANIFEST}", json.dumps({"files": manifest}, indent=1).encode("utf-8"))
+        self.write_manifest(prefix, manifest)
         return manifest
+
+    def write_manifest(self, prefix: str, files: dict[str, dict]) -> None:
+        self.write(f"{prefix}/{MANIFEST}", json.dumps({"files": files}, indent=1).encode("utf-8"))
 
     def manifest(self, prefix: str) -> dict[str, dict]:
         """The manifest of the set ``prefix``; :class:`NotStored` if the set is not completely in the store."""
         try:
-            return json.loads(self.read(f"{prefix}/{MANIFEST}"))["files"]
+            data = self.read(f"{prefix}/{MANIFEST}")
         except NotStored:
             raise NotStored(f"{self.url(prefix)} is not (completely) in {self.where}: it has no {MANIFEST}") from None
+        try:
+            return json.loads(data)["files"]
         except (ValueError, KeyError, TypeError) as exc:
             raise StorageError(f"{self.url(f'{prefix}/{MANIFEST}')} is not a manifest: {exc}") from None
 
@@ -323,7 +328,7 @@ def delete_set(data: DataDir, prefix: str, under: str = "") -> None:
     try:
         if under:
             kept = {name: entry for name, entry in store.manifest(prefix).items() if not name.startswith(under)}
-            store.write(f"{prefix}/{MANIFEST}", json.dumps({"files": kept}, indent=1).encode("utf-8"))
+            store.write_manifest(prefix, kept)
         store.delete(f"{prefix}/{under}")
     except NotStored:
         pass  # never published (a job that wrote nothing): nothing to delete

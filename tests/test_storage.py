@@ -16,6 +16,7 @@ import hashlib
 import io
 import json
 import os
+import pickle
 import shutil
 import signal
 import subprocess
@@ -28,7 +29,7 @@ from pydantic import ValidationError
 
 from drivers.config import ConfigError, InstrumentConfig, StorageConfig, load_config
 from service import storage
-from tests.s3_support import s3, storage_head  # noqa: F401  (s3: the fixture)
+from tests.s3_support import CREDENTIALS, s3, storage_head  # noqa: F401  (s3: the fixture)
 from tests.test_api_support import REPO, free_port, wait_for
 
 SWEEP = {"kind": "zsweep", "z_um": {"start": -10, "stop": 40, "step": 5}, "outputs": ["sff"]}
@@ -132,6 +133,51 @@ def test_a_reprocess_reads_its_stack_from_the_bucket(head, sweep):
     depth = tifffile.imread(server.data_dir / "jobs" / job.id / "results" / "depth.tiff")
     # The same frames through the same processing as the sweep's own, streamed as it was acquired.
     np.testing.assert_array_equal(depth, expected)
+
+
+_WORKER = """
+import pickle, sys
+from service.kinds.offline import process_stack
+args, kwargs = pickle.load(sys.stdin.buffer)
+try:
+    out = process_stack(*args, progress=lambda *values: None, **kwargs)
+except ValueError as exc:
+    sys.exit(f"refused: {exc}")
+pickle.dump(out.dense.depth_um, sys.stdout.buffer)
+"""
+
+
+def test_a_worker_elsewhere_reads_a_stack_by_url_with_its_own_credentials(head, sweep, s3, tmp_path):  # noqa: F811
+    """What a Dask worker on another machine runs: process_stack with the stack's URL and the [storage] section
+    (no secret in either), in a process with no data directory of the service and only its own environment."""
+    server, client = head
+    from api_schemas import ProcessingOptions
+    from drivers.config import CalibrationConfig
+
+    with server.http() as http:
+        expected = tifffile.imread(io.BytesIO(http.get(f"/api/v1/jobs/{sweep.id}/results/depth.tiff").content))
+    config = load_config(server.config).storage
+    url = storage.ObjectStore(config).url(f"jobs/{sweep.id}/raw")
+    task = pickle.dumps(((url, None, None, ["sff"], ProcessingOptions(), CalibrationConfig()), {"stored": config}))
+    assert b"omm3d-test" not in task  # the test credentials' key id and secret both start so
+    home = tmp_path / "home"  # no ~/.aws of this machine's user
+    home.mkdir()
+    # Not on EC2 either: botocore would otherwise ask the instance metadata address for a role, 1 s per try.
+    bare = {name: value for name, value in os.environ.items() if not name.startswith("AWS_")} | {
+        "HOME": str(home), "AWS_EC2_METADATA_DISABLED": "true"}
+
+    def work(env: dict[str, str]) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", _WORKER], input=task, capture_output=True, cwd=tmp_path,
+                              env={**env, "PYTHONPATH": str(REPO)}, timeout=120)
+
+    refused = work(bare)
+    assert refused.returncode == 1
+    assert refused.stderr.decode().strip().splitlines()[-1] == (
+        f"refused: reading {url.removesuffix('/raw')}/manifest.json: the object store at {s3.endpoint_url} ({config.url}) failed: "
+        "NoCredentialsError: Unable to locate credentials")
+    done = work(bare | CREDENTIALS)
+    assert done.returncode == 0, done.stderr.decode()
+    np.testing.assert_array_equal(pickle.loads(done.stdout), expected)
 
 
 def _camera_stack(heights: int = 6) -> np.ndarray:
