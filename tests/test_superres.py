@@ -17,7 +17,7 @@ import torch
 
 from drivers.sim import render_focus_stack, surfaces
 from processing.superres import RegistrationError, degrade, map_super_resolve, register, shift_and_add, super_resolve
-from processing.superres.classical import _EPS, _btv_add, _btv_torch, _SeparableOperator
+from processing.superres.classical import _EPS, _btv_add, _btv_torch, _lbfgs, _SeparableOperator
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from superres_data import load_gray, make_burst, texture  # noqa: E402
@@ -128,6 +128,36 @@ def test_solver_prior_compiled_matches_torch_and_its_gradient(test_seed, record_
     plus = _btv_add(x + h * direction, drs, dcs, weights, _EPS, np.zeros_like(x))
     minus = _btv_add(x - h * direction, drs, dcs, weights, _EPS, np.zeros_like(x))
     assert (plus - minus) / (2 * h) == pytest.approx(float((grad * direction).sum()), rel=1e-5)
+
+def test_solver_lbfgs_reaches_the_minimum_of_an_ill_conditioned_quadratic(test_seed, record_property):
+    """The solver's L-BFGS (gram-matrix two-loop recursion, Armijo backtracking), compiled and in torch's operations.
+
+    ``f(x) = 1/2 sum a_i (x_i - b_i)^2`` with curvatures a_i in [1, 100]: the minimum is ``b``. Measured after 60
+    iterations: 2.0-2.7e-4 from it at seeds 0-2 (torch's own L-BFGS, history 5, strong Wolfe, on such a problem:
+    4.7e-4 after 60 iterations and 67 evaluations); steepest descent contracts by at most (100 - 1) / (100 + 1) per
+    step, 0.3 in 60, so a broken recursion stays ~1 away.
+    """
+    rng = np.random.default_rng(40 + test_seed)
+    a = torch.from_numpy(rng.uniform(1.0, 100.0, 3001).astype(np.float32))
+    b = torch.from_numpy(rng.normal(size=3001).astype(np.float32))
+
+    def objective(x):
+        r = x - b
+        return 0.5 * float((a * r * r).sum()), a * r
+
+    results = []
+    for jit in (True, False):
+        x = torch.zeros(3001)
+        evaluations = _lbfgs(objective, x, 60, jit=jit)
+        results.append(x)
+        record_property(f"error_{'compiled' if jit else 'torch'}", float((x - b).abs().max()))
+        # 60 iterations and the first evaluation; a few backtracking steps at most (measured: 65).
+        assert 61 <= evaluations <= 70
+        assert float((x - b).abs().max()) < 2e-3
+    # The two forms sum in different orders (float32, eps 1.2e-7 at values ~1) through 60 dependent iterations:
+    # measured 2e-5 apart on a non-quadratic objective; 1e-3 is half the distance to the minimum allowed above.
+    assert float((results[0] - results[1]).abs().max()) < 1e-3
+
 
 def test_forward_model_rejects_bad_input():
     with pytest.raises(ValueError, match="multiple of scale"):

@@ -220,21 +220,121 @@ def map_super_resolve(frames, shifts_px, scale: int, *, psf_sigma_px: float = 0.
         return data / n_obs + prior, grad
 
     if n_iter:
-        x.requires_grad_(True)
-        # History 5 instead of 10: the same PSNR to 0.01 dB on the training images at x2 and x4, 13 % less time
-        # (the two-loop recursion passes over the output grid per stored pair).
-        opt = torch.optim.LBFGS([x], lr=1.0, max_iter=n_iter, history_size=5, line_search_fn="strong_wolfe",
-                                tolerance_grad=1e-9, tolerance_change=1e-12)
-
-        def closure() -> torch.Tensor:
-            with torch.no_grad():
-                loss, x.grad = objective(x)
-            return loss
-
-        opt.step(closure)
+        _lbfgs(objective, x, n_iter, jit=op.jit)
     r0 = m * scale
     out = x.detach()[r0:r0 + rows * scale, r0:r0 + cols * scale].cpu().numpy()
     return (out * span + lo).astype(np.float32)
+
+
+# L-BFGS's pairs: 5 instead of 10 gave the same PSNR to 0.01 dB on the training images at x2 and x4 (measured with
+# torch's L-BFGS), for less work per iteration.
+_HISTORY = 5
+# Armijo's sufficient decrease and the most step reductions per iteration (Nocedal & Wright, section 3.1).
+_ARMIJO = 1e-4
+_MAX_BACKTRACK = 10
+
+
+def _lbfgs(objective, x: torch.Tensor, n_iter: int, history: int = _HISTORY, jit: bool = True) -> int:
+    """Minimise ``objective`` (value and gradient at ``x``) over ``x`` in place by ``n_iter`` L-BFGS iterations.
+
+    The two-loop recursion (Nocedal & Wright 2006, algorithm 7.4) is linear in the gradient and the stored pairs, so
+    it runs on their inner products (:func:`_two_loop`, on ``(2m + 1)^2`` numbers), and the grid is passed over
+    twice per iteration: once to form the direction and step along it, once to store the new pair and gradient while
+    taking their inner products with every stored vector (:func:`_step_along`, :func:`_store_pair`: one compiled
+    pass each on the CPU). The textbook form makes ``4m`` passes of dot products and updates, and torch's L-BFGS
+    also clones the point and the gradient per line-search step (25 evaluations on this solver's 20 iterations).
+
+    Line search: the quasi-Newton step ``t = 1``, reduced by quadratic interpolation (to 0.1-0.5 of itself) until
+    Armijo's condition holds; a pair with ``s.y <= 0`` is not stored. Without pairs (the first step, or after a
+    direction that does not descend) the step is ``-g / |g|_1``, as torch's; the stored pair then sets the scale
+    ``s.y / y.y``. ``jit``: the compiled passes (CPU tensors only), else torch's operations. Returns the number of
+    evaluations.
+    """
+    rows = 2 * history + 1
+    point = x.view(-1)
+    # Rows 0..m-1 hold s, m..2m-1 the matching y, the last row the current gradient.
+    mem = x.new_zeros((rows, x.numel()))
+    gram = np.zeros((rows, rows))  # inner products of mem's rows, float64
+    stored: list[int] = []  # slots of the pairs in use, oldest first
+    direction = torch.empty_like(point)
+    value, g = objective(x)
+    value, evaluations = float(value), 1
+    mem[-1].copy_(g.reshape(-1))
+    gram[-1, -1] = float(mem[-1] @ mem[-1])
+    for _ in range(n_iter):
+        coef = _two_loop(gram, stored, history)
+        slope = -float(coef @ gram[:, -1])  # g.d from the inner products, d = -mem^T coef
+        if not slope < 0:  # rounding or a poor pair: start again from the gradient
+            stored.clear()
+            coef = _two_loop(gram, stored, history)
+            slope = -gram[-1, -1]
+        step = 1.0 if stored else min(1.0, 1.0 / float(mem[-1].abs().sum()))
+        _step_along(mem, coef, step, direction, point, jit)
+        for _ in range(_MAX_BACKTRACK):
+            new_value, new_grad = objective(x)
+            new_value, evaluations = float(new_value), evaluations + 1
+            if new_value <= value + _ARMIJO * step * slope:
+                break
+            # Minimum of the parabola through the value, the slope and the new value (NaN: halve).
+            curvature = new_value - value - slope * step
+            trial = -slope * step**2 / (2 * curvature) if math.isfinite(curvature) and curvature > 0 else 0.5 * step
+            trial = min(max(trial, 0.1 * step), 0.5 * step)
+            point.add_(direction, alpha=trial - step)
+            step = trial
+        else:
+            point.add_(direction, alpha=-step)  # no decrease along this direction: stay at the best point
+            return evaluations
+        value = new_value
+        slot = stored.pop(0) if len(stored) == history else len(stored)
+        new = [slot, history + slot, rows - 1]
+        dots = _store_pair(mem, slot, history, direction, step, new_grad.reshape(-1), jit)
+        gram[:, new], gram[new, :] = dots, dots.T
+        if gram[slot, history + slot] > 0:
+            stored.append(slot)
+    return evaluations
+
+
+def _step_along(mem: torch.Tensor, coef: np.ndarray, step: float, direction: torch.Tensor,
+                point: torch.Tensor, jit: bool) -> None:
+    """``direction = -mem^T coef``, then ``point += step * direction``."""
+    if jit:
+        _step_along_cpu(mem.numpy(), -coef.astype(np.float32), np.float32(step), direction.numpy(), point.numpy())
+    else:
+        torch.mv(mem.T, torch.from_numpy(-coef).to(mem), out=direction)
+        point.add_(direction, alpha=step)
+
+
+def _store_pair(mem: torch.Tensor, slot: int, history: int, direction: torch.Tensor, step: float,
+                new_grad: torch.Tensor, jit: bool) -> np.ndarray:
+    """Rows ``slot`` and ``history + slot`` of ``mem`` := ``s = step * direction``, ``y = new_grad - mem[-1]``; the
+    last row := ``new_grad``. Returns the (rows, 3) float64 inner products of every row with these three."""
+    if jit:
+        return _store_pair_cpu(mem.numpy(), slot, history + slot, direction.numpy(), np.float32(step),
+                               new_grad.numpy())
+    torch.mul(direction, step, out=mem[slot])
+    torch.sub(new_grad, mem[-1], out=mem[history + slot])
+    mem[-1].copy_(new_grad)
+    return torch.stack([mem @ mem[i] for i in (slot, history + slot, -1)], 1).double().cpu().numpy()
+
+
+def _two_loop(gram: np.ndarray, stored: list[int], history: int) -> np.ndarray:
+    """Coefficients ``c`` of the L-BFGS direction ``-sum_u c_u mem[u]`` (Nocedal & Wright, algorithm 7.4).
+
+    ``q`` and ``r`` of the textbook recursion are kept as coefficients over the rows of the history (s, y and the
+    gradient); every inner product it needs is a row of ``gram`` times them.
+    """
+    coef = np.zeros(len(gram))
+    coef[-1] = 1.0  # q = g
+    alphas = []
+    for p in reversed(stored):
+        alphas.append(coef @ gram[p] / gram[p, history + p])
+        coef[history + p] -= alphas[-1]
+    if stored:
+        newest = stored[-1] + history
+        coef *= gram[stored[-1], newest] / gram[newest, newest]  # H0 = (s.y / y.y) I
+    for p, alpha in zip(stored, reversed(alphas)):
+        coef[p] += alpha - coef @ gram[history + p] / gram[p, history + p]
+    return coef
 
 
 class _SeparableOperator:
@@ -376,3 +476,51 @@ def _adjoint_cpu(r, wy, wx, y0, x0, s, rows_hr, cols_hr):  # pragma: no cover (c
                 for c in range(cols_hr):
                     dst[c] += w * src[c]
     return out
+
+
+# Chunks of the flat grid per parallel task in the L-BFGS kernels: long enough to vectorise, and each task keeps
+# its own partial sums.
+_CHUNK = 1 << 14
+
+
+@numba.njit(**_JIT)
+def _step_along_cpu(mem, coef, step, direction, point):  # pragma: no cover (compiled)
+    """:func:`_step_along` in one pass over the history."""
+    rows, n = mem.shape
+    for c in numba.prange((n + _CHUNK - 1) // _CHUNK):
+        lo, hi = c * _CHUNK, min(n, (c + 1) * _CHUNK)
+        d = direction[lo:hi]
+        d[:] = 0.0
+        for r in range(rows):
+            if coef[r] != 0.0:
+                w, src = coef[r], mem[r, lo:hi]
+                for j in range(hi - lo):
+                    d[j] += w * src[j]
+        p = point[lo:hi]
+        for j in range(hi - lo):
+            p[j] += step * d[j]
+
+
+@numba.njit(**_JIT)
+def _store_pair_cpu(mem, s_row, y_row, direction, step, new_grad):  # pragma: no cover (compiled)
+    """:func:`_store_pair` in one pass: the new rows written and their inner products summed per chunk."""
+    rows, n = mem.shape
+    n_chunks = (n + _CHUNK - 1) // _CHUNK
+    partial = np.zeros((n_chunks, rows, 3))
+    for c in numba.prange(n_chunks):
+        lo, hi = c * _CHUNK, min(n, (c + 1) * _CHUNK)
+        s, y, g = mem[s_row, lo:hi], mem[y_row, lo:hi], mem[rows - 1, lo:hi]
+        for j in range(hi - lo):
+            s[j] = step * direction[lo + j]
+            y[j] = new_grad[lo + j] - g[j]
+            g[j] = new_grad[lo + j]
+        for r in range(rows):
+            src = mem[r, lo:hi]
+            ds, dy, dg = np.float32(0.0), np.float32(0.0), np.float32(0.0)
+            for j in range(hi - lo):
+                ds += src[j] * s[j]
+                dy += src[j] * y[j]
+                dg += src[j] * g[j]
+            partial[c, r, 0], partial[c, r, 1], partial[c, r, 2] = ds, dy, dg
+    return partial.sum(axis=0)
+
