@@ -130,12 +130,13 @@ def section(cases: list[dict], command: str) -> str:
              "optics\", reads it). "
              "σ in Z steps (bracket frames, refocus planes). \"split\" / \"interleaved\": share of points valid in "
              "both measurements whose heights differ by at most twice the combined σ (median |Δ|/σ in brackets).", "",
-             "| data | size | valid | median σ | fine / coarse | split (independent noise) | interleaved planes | "
-             "edges | edge split |", "| --- | --- | ---: | ---: | --- | --- | --- | --- | --- |"]
+             "| data | size | valid | median σ | scales: fine / coarse / half / half coarse | split (independent noise) "
+             "| interleaved planes | edges | edge split |", "| --- | --- | ---: | ---: | --- | --- | --- | --- | --- |"]
     for c in cases:
         k, h, w = c["shape"]
-        lines.append(f"| {c['name']} | {k} x {h} x {w} | {c['valid']:.3f} | {c['sigma']:.3f} | "
-                     f"{c['scale']['fine']} / {c['scale']['coarse']} | {fmt_agreement(c['split'])} | "
+        scales = " / ".join(str(c["scale"][name]) for name in ("fine", "coarse", "half", "half_coarse"))
+        lines.append(f"| {c['name']} | {k} x {h} x {w} | {c['valid']:.3f} | {c['sigma']:.3f} | {scales} | "
+                     f"{fmt_agreement(c['split'])} | "
                      f"{fmt_agreement(c['interleaved']) if 'interleaved' in c else '-'} | {c['edges']} | "
                      f"{fmt_agreement(c['edge_split'])} |")
     lines += ["", "Texture quintiles (all-in-focus Tenengrad, weakest first): valid share / median σ (steps)", "",

@@ -460,8 +460,10 @@ class FocusAccumulator:
         # AFVA's network takes the whole stack, so with it the accumulator keeps every slice.
         self._slices: list[np.ndarray] | None = [] if self.options["aggregation"] == "afva" else None
         # the half-resolution scales (box aggregation: they measure what the finer scales could not, whatever
-        # aggregated those), fed by add only
-        self._half = _HalfScale(dict(self.options, aggregation="box")) if self._scales else None
+        # aggregated those), fed by add only; an infinite limit keeps every located peak, so no point waits for them
+        limit = self.options["max_uncertainty_um"]
+        self._half = (_HalfScale(dict(self.options, aggregation="box"))
+                      if self._scales and (limit is None or np.isfinite(limit)) else None)
 
     @property
     def z_um(self) -> np.ndarray:
