@@ -35,19 +35,23 @@ import logging
 import tempfile
 import threading
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path, PurePosixPath
-from typing import Iterator
+from typing import Callable, Iterable, Iterator, TypeVar
 
 from drivers.config import StorageConfig
 from service.files import DataDir, atomic_path, sha256_of
 
 log = logging.getLogger("omm3d.storage")
+T = TypeVar("T")
 
 MANIFEST = "manifest.json"
 PARTIAL = "partial"
 """Where objects are uploaded before they are moved to their final keys (a bucket lifecycle rule may expire it)."""
 _CHUNK = 1 << 20
+PARALLEL_OBJECTS = 8
+"""Objects of a set uploaded or downloaded at once: each costs a few requests that mostly wait on the store."""
 PART_BYTES = 16 << 20
 """Part size of a multipart upload (S3's minimum is 5 MiB): stacks and results of tens of MB go in a few parts."""
 # A store that does not answer must fail the job within seconds, not after botocore's default 60 s x retries.
@@ -113,6 +117,9 @@ class ObjectStore:
         partial = f"{PARTIAL}/{uuid.uuid4().hex}-{PurePosixPath(key).name}"
         try:
             self.fs.put_file(str(source), self._path(partial), **self._put)
+        except Exception as exc:  # nothing under the temporary key (s3fs aborts a multipart upload that fails)
+            raise self._failed(exc, key, "uploading") from None
+        try:
             stored = self.fs.info(self._path(partial))["size"]
             if stored != size:
                 raise StorageError(f"uploading {self.url(key)}: {self.where} holds {stored} of its {size} bytes")
@@ -189,13 +196,17 @@ class ObjectStore:
         """Upload every file under ``root / prefix`` (temporary files of atomic writes excepted), then its
         ``manifest.json`` (name -> size and SHA-256); returns the manifest."""
         directory = root / prefix
-        manifest: dict[str, dict] = {}
-        for path in sorted(p for p in directory.rglob("*") if p.is_file()):
-            name = path.relative_to(directory).as_posix()
-            if any(part.startswith(".") for part in PurePosixPath(name).parts):
-                continue  # atomic_path's .tmp-* files, an upload's .stack.part: not (yet) data
-            manifest[name] = {"size": path.stat().st_size, "sha256": sha256_of(path)}
+        files = {path.relative_to(directory).as_posix(): path for path in sorted(directory.rglob("*"))
+                 if path.is_file() and not any(part.startswith(".") for part in path.relative_to(directory).parts)}
+        # (atomic_path's .tmp-* files and an upload's .stack.part are not, or not yet, data.)
+
+        def one(name: str) -> dict:
+            path = files[name]
+            entry = {"size": path.stat().st_size, "sha256": sha256_of(path)}
             self.put(f"{prefix}/{name}", path)
+            return entry
+
+        manifest = dict(zip(files, _each(one, files)))
         self.write_manifest(prefix, manifest)
         return manifest
 
@@ -216,10 +227,23 @@ class ObjectStore:
     def restore(self, prefix: str, target: Path, under: str = "") -> Path:
         """Download the files of set ``prefix`` whose names start with ``under`` into ``target`` (the set's
         layout), each checked against the manifest; returns ``target``."""
-        for name, entry in self.manifest(prefix).items():
-            if name.startswith(under):
-                self.get(f"{prefix}/{name}", target / name, entry["sha256"])
+        wanted = {name: entry for name, entry in self.manifest(prefix).items() if name.startswith(under)}
+        _each(lambda name: self.get(f"{prefix}/{name}", target / name, wanted[name]["sha256"]), wanted)
         return target
+
+
+def _each(fn: Callable[[str], T], names: Iterable[str]) -> list[T]:
+    """``fn`` of each name, :data:`PARALLEL_OBJECTS` at a time (an object's requests mostly wait for the store);
+    the first failure is raised once those under way have ended, and the rest are not started (a store that is
+    away fails the set within one object's retries)."""
+    with ThreadPoolExecutor(PARALLEL_OBJECTS, thread_name_prefix="omm3d-storage") as pool:
+        futures = [pool.submit(fn, name) for name in names]
+        try:
+            return [future.result() for future in futures]
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
 
 
 def _checked(key: str) -> str:

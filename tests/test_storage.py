@@ -27,7 +27,7 @@ import pytest
 import tifffile
 from pydantic import ValidationError
 
-from drivers.config import ConfigError, InstrumentConfig, StorageConfig, load_config
+from drivers.config import ConfigError, InstrumentConfig, RetentionConfig, StorageConfig, load_config
 from service import storage
 from tests.s3_support import CREDENTIALS, s3, storage_head  # noqa: F401  (s3: the fixture)
 from tests.test_api_support import REPO, free_port, wait_for
@@ -318,3 +318,35 @@ def test_the_storage_section_of_the_scale_out_document_is_a_valid_configuration(
     assert load_config(tmp_path / "head.toml").storage == StorageConfig(
         url="s3://omm3d/plant", endpoint_url="https://objects.plant.example:9000", region="eu-central-1",
         profile="omm3d")
+
+
+def test_retention_deletes_the_objects_too(tmp_path):
+    from service import retention
+    from service.files import DataDir
+    from service.store import Store, UploadRecord
+
+    data = DataDir(tmp_path / "data", StorageConfig(url=f"file://{tmp_path}/store"))
+    records = Store(data.root)
+    job, _ = records.create_job("zsweep", {"kind": "zsweep"}, actor="k1")
+    for folder in (data.raw(job.id), data.results(job.id)):
+        folder.mkdir(parents=True)
+        (folder / "data.bin").write_bytes(folder.name.encode())
+    records.finish(job.id, "succeeded")
+    assert storage.publish_job(data, job.id) is None
+    data.upload("u_000000000001").mkdir(parents=True)
+    data.upload_stack("u_000000000001", "npy").write_bytes(b"stack")
+    records.add_upload(UploadRecord(id="u_000000000001", filename="s.npy", format="npy", size_bytes=5,
+                                    sha256=_sha256(b"stack"), shape=[3, 4, 5], dtype="uint8", created_at=0.0))
+    storage.ObjectStore(data.storage).publish(data.root, "uploads/u_000000000001")
+    store = storage.ObjectStore(data.storage)
+    later = records.job(job.id).finished_at + 2 * retention.DAY_S
+    # keep_raw_days: the raw objects go, the manifest first written anew without them; the results stay.
+    report = retention.apply(records, data, RetentionConfig(keep_raw_days=1), now=later)
+    assert report.raw == [job.id]
+    assert sorted(store.list(f"jobs/{job.id}")) == [f"jobs/{job.id}/manifest.json", f"jobs/{job.id}/results/data.bin"]
+    assert store.manifest(f"jobs/{job.id}") == {"results/data.bin": {"size": 7, "sha256": _sha256(b"results")}}
+    # keep_days: the job's and the upload's objects go with their records.
+    report = retention.apply(records, data, RetentionConfig(keep_days=1), now=later)
+    assert (report.jobs, report.uploads) == ([job.id], ["u_000000000001"])
+    assert store.list("jobs") == {} and store.list("uploads") == {}
+    records.close()
