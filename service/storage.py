@@ -225,9 +225,9 @@ class ObjectStore:
             raise StorageError(f"{self.url(f'{prefix}/{MANIFEST}')} is not a manifest: {exc}") from None
 
     def restore(self, prefix: str, target: Path, under: str = "") -> Path:
-        """Download the files of set ``prefix`` whose names start with ``under`` into ``target`` (the set's
-        layout), each checked against the manifest; returns ``target``."""
-        wanted = {name: entry for name, entry in self.manifest(prefix).items() if name.startswith(under)}
+        """Download the files of set ``prefix`` that are ``under`` (a file or directory of the set; all without)
+        into ``target`` (the set's layout), each checked against the manifest; returns ``target``."""
+        wanted = {name: entry for name, entry in self.manifest(prefix).items() if _within(name, under)}
         _each(lambda name: self.get(f"{prefix}/{name}", target / name, wanted[name]["sha256"]), wanted)
         return target
 
@@ -244,6 +244,11 @@ def _each(fn: Callable[[str], T], names: Iterable[str]) -> list[T]:
             for future in futures:
                 future.cancel()
             raise
+
+
+def _within(name: str, under: str) -> bool:
+    """Whether the set's file ``name`` is the file or in the directory ``under`` (every file when it is empty)."""
+    return not under or name == under.rstrip("/") or name.startswith(f"{under.rstrip('/')}/")
 
 
 def _checked(key: str) -> str:
@@ -351,7 +356,7 @@ def delete_set(data: DataDir, prefix: str, under: str = "") -> None:
         return
     try:
         if under:
-            kept = {name: entry for name, entry in store.manifest(prefix).items() if not name.startswith(under)}
+            kept = {name: entry for name, entry in store.manifest(prefix).items() if not _within(name, under)}
             store.write_manifest(prefix, kept)
         store.delete(f"{prefix}/{under}")
     except NotStored:
