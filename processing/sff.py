@@ -522,22 +522,17 @@ class FocusAccumulator:
                              f"{getattr(score, 'dtype', type(score).__name__)} {getattr(score, 'shape', '')}")
         if not np.isfinite(score).all():
             raise ValueError("score must be finite")
-        self._fold(image, float(z_um), (score, None, coarse_focus(score, COARSE_FACTOR), None))
+        self._fold(image, float(z_um), (score, None, coarse_focus(score, COARSE_FACTOR)), half=False)
 
-    def _measure(self, image: np.ndarray) -> tuple:
-        """Focus of one slice for the dense tracker, with ``edges`` the raw Sobel energy, the dense focus on
-        the coarse grid, and the slice reduced for the half-resolution scales with its own focus, or None
-        (thread-safe)."""
+    def _measure(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """Focus of one slice for the dense tracker, with ``edges`` the raw Sobel energy, and the dense focus on
+        the coarse grid (thread-safe)."""
         dense = focus_measure(image, self.options["measure"], self.options["window"])
         edge = focus_measure(image, "tenengrad", self.edge_window) if self.edges else None
-        half = None
-        if self._half is not None and min(image.shape) >= HALF_FACTOR * _MIN_HALF_PX:
-            small = cv2.resize(image, (image.shape[1] // HALF_FACTOR, image.shape[0] // HALF_FACTOR),
-                               interpolation=cv2.INTER_AREA)
-            half = (small, self._half._measure(small))
-        return dense, edge, coarse_focus(dense, COARSE_FACTOR), half
+        return dense, edge, coarse_focus(dense, COARSE_FACTOR)
 
-    def _fold(self, image: np.ndarray, z: float, scores: tuple) -> None:
+    def _fold(self, image: np.ndarray, z: float, scores: tuple[np.ndarray, np.ndarray | None],
+              half: bool = True) -> None:
         if self._shape is None:
             self._shape, self._dtype = image.shape, image.dtype
             self._dense = _PeakTracker(image.shape, self.options["interp_step"], image.dtype, keep_sum=True)
@@ -549,8 +544,12 @@ class FocusAccumulator:
                 self._image_sum = np.zeros(image.shape, np.float64)  # exact for integer images
         self._dense.add(scores[0], image)
         self._coarse.add(scores[2], None)
-        if scores[3] is not None:
-            self._half._fold(scores[3][0], z, scores[3][1])
+        if half and self._half is not None and min(image.shape) >= HALF_FACTOR * _MIN_HALF_PX:
+            # here rather than in _measure: feed measures the next slice on the other core meanwhile, and that
+            # full-resolution measure is the longer of the two halves of a slice's work
+            small = cv2.resize(image, (image.shape[1] // HALF_FACTOR, image.shape[0] // HALF_FACTOR),
+                               interpolation=cv2.INTER_AREA)
+            self._half._fold(small, z, self._half._measure(small))
         self._noise.add(image)
         if self.edges:
             self._edge.add(scores[1], None)
