@@ -109,13 +109,21 @@ def _table(rows: list[dict], header: list[str], cells) -> list[str]:
     return lines
 
 
+def _scales(counts: dict | None) -> str:
+    """Shares of the frame measured at each scale of shape_from_focus (FocusResult.scale)."""
+    if not counts:
+        return "-"
+    total = sum(counts.values())
+    return " / ".join(f"{counts.get(name, 0) / total:.3f}" for name in ("fine", "coarse", "half", "half_coarse"))
+
+
 def tables(rows: list[dict]) -> str:
     dense = _table(rows, ["K", "tb ok", "chance", "ours coverage", "vs tb", "kept", "RMSE (steps)", "bad > 2 steps",
-                          "in 2σ"],
+                          "in 2σ", "measured by scale: fine / coarse / half / half coarse"],
                    lambda r: [str(r["slices"]), f"{r['tb_ok']:.3f}", f"{r['chance']:.2f}", f"{r['coverage']:.3f}",
                               f"{r['vs_tb']:.2f}",
                               f"{r['kept']:.3f}", _fmt(r["rmse"], ".3f"), f"{r['bad']:.4f}",
-                              _fmt(r["in_2sigma"], ".3f")])
+                              _fmt(r["in_2sigma"], ".3f"), _scales(r["scales"])])
     edges = _table(rows, ["edge points", "edge bad > 2 steps", "edge RMSE (steps)", "in 2σ", "step height (µm)"],
                    lambda r: [str(r["edge_points"]), f"{r['edge_bad']:.4f}", _fmt(r["edge_rmse"], ".3f"),
                               _fmt(r["edge_in_2sigma"], ".3f"), _fmt(r.get("step_um"), ".2f")])
