@@ -5,9 +5,12 @@ Through ``omm3d serve``: a Z-sweep's raw frames and results are in the bucket wi
 and the job's manifest record; a download is served from the bucket once the local copy is gone, checked; an object
 corrupted in the bucket is refused with a 502 naming it; a reprocess and a process job read their stack from the
 bucket with the local copy gone, and give the results of the local copy bit for bit; deleting a job or an upload
-removes its objects. Through :class:`service.storage.ObjectStore`: an upload killed half-way (SIGKILL of the process
-uploading, mid multipart upload) leaves nothing under its final key. An unreachable store fails the job naming its
-endpoint, the raw data kept in the data directory; a bad ``[storage]`` section is refused naming the field.
+removes its objects, and so does retention. What a Dask worker on another machine runs reads a stack by URL with
+the credentials of its own environment only. Through :class:`service.storage.ObjectStore`: an upload killed
+half-way (SIGKILL of the process uploading, mid multipart upload) leaves nothing under its final key; a ``file://``
+store keeps the same protocol. An unreachable store fails the job naming its endpoint, the raw data kept in the
+data directory; a bad ``[storage]`` section is refused naming the field, and the one shown over the API holds no
+credential.
 """
 
 from __future__ import annotations
@@ -82,6 +85,15 @@ def test_a_sweep_is_in_the_bucket_with_its_recorded_checksums(head, sweep, s3, b
     assert {r.name for r in results} >= {"depth.tiff", "report.json"}
     for result in results:
         assert result.sha256 == _sha256(objects[f"results/{result.name}"]), result.name
+
+
+def test_the_configuration_shown_over_the_api_holds_no_credential(head, s3, bucket):  # noqa: F811
+    server, _ = head
+    with server.http() as http:
+        answer = http.get("/api/v1/config")
+    assert answer.json()["storage"] == {"url": f"s3://{bucket}/plant/cell-1", "endpoint_url": s3.endpoint_url,
+                                        "region": None, "profile": None}
+    assert not any(secret in answer.text for secret in CREDENTIALS.values() if secret.startswith("omm3d-test"))
 
 
 def test_a_download_comes_from_the_bucket_once_the_local_copy_is_gone(head, sweep, tmp_path):
