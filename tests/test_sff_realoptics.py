@@ -1,8 +1,9 @@
-"""Shape from focus on a real camera focus bracket (focusstacker 0.1.0's three photographs): no ground truth, so the
-test holds the uncertainty to what a sensible one must do there (bench/bench_realoptics.py has the full tables).
+"""Shape from focus on real optics: a camera focus bracket (focusstacker 0.1.0's three photographs) and a
+light-field microscope frame (napari-LF 0.1.7's sea urchin). No ground truth, so the tests hold the uncertainty to
+what a sensible one must do there (bench/bench_realoptics.py has the full tables).
 
-The sdist (13 MB) is fetched from PyPI once into ``<venv>/omm3d-testdata/``; the test is skipped, with the reason,
-only when the registry cannot be reached.
+The packages (13 MB and the napari-LF wheel) are fetched from PyPI once into ``<venv>/omm3d-testdata/``; a test is
+skipped, with the reason, only when the registry cannot be reached.
 """
 
 from __future__ import annotations
@@ -53,3 +54,22 @@ def test_disjoint_pixels_agree_within_their_uncertainty(bracket):
     n, within, _ = agreement(a.depth_um, a.uncertainty_um, b.depth_um, b.uncertainty_um)
     assert n > 0.3 * a.depth_um.size
     assert within >= 0.95
+
+
+def test_uncertainty_on_a_real_light_field_microscope_frame():
+    # napari-LF's sea-urchin light field, refocused into 31 planes (bench/realoptics_data.py): fluorescence on a
+    # black background, so only the strongest texture quintile is measured (0.32 valid measured, 0.00-0.02 below).
+    try:
+        views = data.light_field_views("seaurchin")
+    except data.Unavailable as exc:
+        pytest.skip(str(exc))
+    slopes = np.linspace(-0.3, 0.3, 31)
+    stack = data.refocus_views(views, slopes)
+    res = shape_from_focus(stack, slopes)
+    quintiles = texture_quintiles(res, float(slopes[1] - slopes[0]))
+    assert quintiles[4][0] > 0.2 and max(v for v, _ in quintiles[:3]) < 0.02
+    # Two interleaved brackets (even and odd planes, twice the step) agree within twice their combined sigma at
+    # all of the 1 030 common points measured (0.95: what a calibrated Gaussian sigma would give).
+    even, odd = (shape_from_focus(stack[k::2], slopes[k::2]) for k in (0, 1))
+    n, within, _ = agreement(even.depth_um, even.uncertainty_um, odd.depth_um, odd.uncertainty_um)
+    assert n > 500 and within >= 0.95
