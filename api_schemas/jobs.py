@@ -139,12 +139,13 @@ class ProcessingOptions(Model):
                                                                   f"({_EFF_DEFAULTS['lower'].default:g}).")
     aggregation: Literal["box", "afva"] | None = Field(
         None, description="How the focus volume is aggregated: `box` (the window above) or `afva`, seed 001's "
-                          "adaptive aggregation, a small CNN trained on this stack alone (minutes on a CPU; the "
-                          "job's progress reports `eta_s`; docs/afva.md says when it pays).")
-    afva_epochs: int | None = Field(None, ge=1, le=1000, description=f"AFVA training epochs "
-                                                                      f"({SFF_DEFAULTS['afva_epochs']}); the time "
-                                                                      "budget scales with it.")
-    afva_seed: int | None = Field(None, ge=0, description=f"AFVA's initial weights and crops "
+                          "adaptive aggregation, a small CNN trained once on simulated sweeps (seconds on a CPU; "
+                          "with adaptation epochs the job's progress reports `eta_s`; docs/afva.md says when it "
+                          "pays).")
+    afva_epochs: int | None = Field(None, ge=0, le=1000, description=f"AFVA adaptation epochs on this stack "
+                                                                      f"({SFF_DEFAULTS['afva_epochs']}: the prior as "
+                                                                      "trained); the time budget scales with it.")
+    afva_seed: int | None = Field(None, ge=0, description=f"AFVA adaptation's crops and noise "
                                                           f"({SFF_DEFAULTS['afva_seed']}): the same seed and stack "
                                                           "give the same result on the same device.")
     step_height: StepHeight | None = Field(None, description="Also report a step height between two regions.")

@@ -1,18 +1,23 @@
-"""Adaptive focus volume aggregation (seed 001, issue 6) against box aggregation: accuracy, repeatability, cost.
+"""Adaptive focus volume aggregation (seed 001; issues 6, 16) against box aggregation: accuracy, repeatability, cost.
+
+AFVA is the prior of processing/afva_prior.pt (bench/train_afva.py), run as it is (``--epochs 0``, the default)
+or adapted to each stack for ``--epochs`` steps of the seed's unsupervised loss.
 
 Run from the repository root; each part stores its table in bench/afva_results/<part>.json (so the parts can run
 as separate processes) and ``--write`` puts the tables it finds into the AFVA section of docs/benchmarks.md::
 
-    .venv/bin/python bench/bench_afva.py accuracy            # simulated scenes, box vs AFVA, same refinement
-    .venv/bin/python bench/bench_afva.py lightfield          # one refocused light-field stack
-    .venv/bin/python bench/bench_afva.py repeat --runs 10    # seed 001 Fig. 8: fresh noise, retrained each time
-    .venv/bin/python bench/bench_afva.py cost                # training + inference time at full size
-    .venv/bin/python bench/bench_afva.py --write             # docs/benchmarks.md from the stored parts
+    .venv/bin/python bench/bench_afva.py accuracy --threads 1          # simulated scenes, box vs AFVA (prior and
+                                                                       # adapted), same refinement
+    .venv/bin/python bench/bench_afva.py realtex --threads 1           # bench/realtex_data.py's photo scenes
+    .venv/bin/python bench/bench_afva.py lightfield --threads 1        # one refocused light-field stack
+    .venv/bin/python bench/bench_afva.py repeat --runs 10 --threads 1  # seed 001 Fig. 8: fresh noise every run
+    .venv/bin/python bench/bench_afva.py cost --threads 1              # features + inference (+ adaptation)
+    .venv/bin/python bench/bench_afva.py --write                       # docs/benchmarks.md from the stored parts
 
-Metrics on valid points, depths in Z steps (planes for the light field): RMSE against the simulator's truth,
-coverage (share of valid points), and bumpiness (Honauer et al., "A dataset and evaluation methodology for depth
-estimation on 4D light fields", ACCV 2016): the Frobenius norm of the Hessian of the error, clipped at 0.05 and
-times 100, averaged over valid points away from creases of the true surface.
+Metrics on valid points, depths in Z steps (planes for the light field): RMSE against the truth, coverage (share
+of valid points), and bumpiness (Honauer et al., "A dataset and evaluation methodology for depth estimation on 4D
+light fields", ACCV 2016): the Frobenius norm of the Hessian of the error, clipped at 0.05 and times 100, averaged
+over valid points away from creases of the true surface.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from benchdoc import write_section
 
 from drivers.sim import render_focus_stack, surfaces
-from processing.afva import HALO_PX, aggregate_focus_volume
+from processing.afva import aggregate_focus_volume
 from processing.sff import shape_from_focus
 
 RESULTS = ROOT / "bench" / "afva_results"
@@ -45,11 +50,14 @@ PX_UM = 0.69
 DZ_UM = 3.0
 
 
-SCENES = ("truncated_pyramids", "step", "v_grooves", "spherical_cap")
+SCENES = ("truncated_pyramids", "step", "v_grooves", "spherical_cap", "weak_v_grooves")
+# The sloped and weak-texture scenes, where issue 16 asks AFVA for 15 % less RMSE than box aggregation.
+SLOPED_OR_WEAK = ("truncated_pyramids", "v_grooves", "spherical_cap", "weak_v_grooves")
 
 
 def scene(name: str, shape: tuple[int, int]):
-    """The accuracy scenes of docs/processing.md at half the relief and pitch, to fit small volumes."""
+    """The accuracy scenes of docs/processing.md at half the relief and pitch (the simulator's procedural texture,
+    which the prior was not trained on), and the V-grooves at a tenth of the texture contrast."""
     if name == "truncated_pyramids":
         return surfaces.truncated_pyramids(shape, PX_UM, height_um=15.0, pitch_um=30.0)
     if name == "step":
@@ -58,6 +66,8 @@ def scene(name: str, shape: tuple[int, int]):
         return surfaces.v_grooves(shape, PX_UM, depth_um=15.0, pitch_um=30.0, land_frac=0.5)
     if name == "spherical_cap":
         return surfaces.spherical_cap(shape, PX_UM, radius_um=25.0, height_um=15.0)
+    if name == "weak_v_grooves":
+        return surfaces.v_grooves(shape, PX_UM, depth_um=15.0, pitch_um=30.0, land_frac=0.5, contrast=0.08)
     raise KeyError(name)
 
 
@@ -96,6 +106,25 @@ def common_rmse(depth: np.ndarray, truth: np.ndarray, mask: np.ndarray, step: fl
     return float(np.sqrt(np.mean(((depth - truth)[mask] / step) ** 2)))
 
 
+def compare(stack: np.ndarray, z_um: np.ndarray, truth_um: np.ndarray, epochs: int) -> dict:
+    """Box, the AFVA prior and (``epochs`` > 0) the adapted AFVA on one stack: refined and raw scores, the scores
+    on the points that box and the prior both keep, and the AFVA times."""
+    runs = {"box": shape_from_focus(stack, z_um),
+            "afva": shape_from_focus(stack, z_um, aggregation="afva", afva_device="cpu")}
+    if epochs:
+        runs["adapted"] = shape_from_focus(stack, z_um, aggregation="afva", afva_epochs=epochs, afva_device="cpu")
+    both = runs["box"].valid & runs["afva"].valid
+    row = dict(shape=list(stack.shape), both=float(both.mean()),
+               infer_s=runs["afva"].aggregation["infer_s"])
+    for key, r in runs.items():
+        row[key] = scores(r.depth_um, truth_um, DZ_UM)
+        row[f"{key}_raw"] = scores(r.depth_raw_um, truth_um, DZ_UM)
+        row[f"{key}_both"] = common_rmse(r.depth_um, truth_um, both, DZ_UM) if key != "adapted" else None
+    if epochs:
+        row["train_s"] = runs["adapted"].aggregation["train_s"]
+    return row
+
+
 def part_accuracy(args) -> dict:
     # Scenes run separately (--scenes) replace their rows in the stored table.
     stored = RESULTS / "accuracy.json"
@@ -103,16 +132,22 @@ def part_accuracy(args) -> dict:
         if stored.exists() else []
     for name in args.scenes:
         fs = sweep(name, (args.size, args.size))
-        box = shape_from_focus(fs.stack, fs.z_um)
-        afva = shape_from_focus(fs.stack, fs.z_um, aggregation="afva", afva_epochs=args.epochs, afva_device="cpu")
-        both = box.valid & afva.valid
-        rows.append(dict(scene=name, shape=list(fs.stack.shape), box=scores(box.depth_um, fs.height_um, DZ_UM),
-                         afva=scores(afva.depth_um, fs.height_um, DZ_UM), both=float(both.mean()),
-                         box_both=common_rmse(box.depth_um, fs.height_um, both, DZ_UM),
-                         afva_both=common_rmse(afva.depth_um, fs.height_um, both, DZ_UM),
-                         box_raw=scores(box.depth_raw_um, fs.height_um, DZ_UM),
-                         afva_raw=scores(afva.depth_raw_um, fs.height_um, DZ_UM), train_s=afva.aggregation["train_s"]))
+        rows.append(dict(scene=name, **compare(fs.stack, fs.z_um, fs.height_um, args.epochs)))
         print(rows[-1], flush=True)
+    return dict(epochs=args.epochs, size=args.size, rows=rows)
+
+
+def part_realtex(args) -> dict:
+    """bench/realtex_data.py's scenes (an independent renderer over scikit-image's photographs); the held-out
+    textures are the benchmark, those marked train were used to tune the box pipeline (none trained the prior)."""
+    from bench import realtex_data
+
+    rows = []
+    for name, texture, held_out in realtex_data.cases(args.quick):
+        sw = realtex_data.sweep(name, texture)
+        rows.append(dict(scene=name, texture=texture, held_out=held_out,
+                         **compare(sw.stack, sw.z_um, sw.height_um, args.epochs)))
+        print({k: rows[-1][k] for k in ("scene", "texture", "box", "afva")}, flush=True)
     return dict(epochs=args.epochs, rows=rows)
 
 
@@ -161,14 +196,17 @@ def part_lightfield(args) -> dict:
 
 
 def part_repeat(args) -> dict:
-    depths: dict[str, list[np.ndarray]] = {"box": [], "afva": []}
+    """Seed 001 Fig. 8: ``runs`` measurements with fresh sensor noise. The prior runs as it is (its result depends
+    on the stack alone); with ``--epochs`` the adapted AFVA is also run, with a new adaptation seed every run."""
+    keys = ["box", "afva"] + (["adapted"] if args.epochs else [])
+    depths: dict[str, list[np.ndarray]] = {key: [] for key in keys}
     for run in range(args.runs):
         fs = sweep(args.scene, (args.size, args.size), seed=100 + run)
         depths["box"].append(shape_from_focus(fs.stack, fs.z_um).depth_um)
-        # A fresh model every run, with its own initial weights (seed 001: "retrained ... without pre-trained
-        # weights").
-        depths["afva"].append(shape_from_focus(fs.stack, fs.z_um, aggregation="afva", afva_epochs=args.epochs,
-                                               afva_seed=run, afva_device="cpu").depth_um)
+        depths["afva"].append(shape_from_focus(fs.stack, fs.z_um, aggregation="afva", afva_device="cpu").depth_um)
+        if args.epochs:
+            depths["adapted"].append(shape_from_focus(fs.stack, fs.z_um, aggregation="afva", afva_epochs=args.epochs,
+                                                      afva_seed=run, afva_device="cpu").depth_um)
         print("run", run, flush=True)
     out = dict(runs=args.runs, epochs=args.epochs, scene=args.scene,
                shape=[int(fs.stack.shape[0]), args.size, args.size])
@@ -181,6 +219,8 @@ def part_repeat(args) -> dict:
 
 
 def part_cost(args) -> dict:
+    """Wall time of the AFVA aggregation (features, ``--epochs`` adaptation steps, tiled inference) against the
+    whole box pipeline on the same stack, in the same process."""
     rows = []
     for k, h, w in ((32, 256, 256), (35, 576, 768)):
         surf = surfaces.truncated_pyramids((h, w), PX_UM, height_um=float(3 * (k - 6)), pitch_um=80.0)
@@ -189,51 +229,69 @@ def part_cost(args) -> dict:
         started = time.perf_counter()
         box = shape_from_focus(stack, z)
         box_s = time.perf_counter() - started
-        tiles = -(-h // args.tile_px) * -(-w // args.tile_px)
-        if tiles == 1:
-            run = aggregate_focus_volume(stack, box.index, epochs=args.timed_epochs, device="cpu",
-                                         tile_px=args.tile_px)
-            infer_s, timed = run.infer_s, "all"
-        else:
-            # Every tile is at most tile + 2 halo square: time one such region, count it for every tile.
-            side = args.tile_px + 2 * HALO_PX
-            run = aggregate_focus_volume(stack[:, :side, :side], box.index[:side, :side], epochs=args.timed_epochs,
-                                         device="cpu", tile_px=side)
-            infer_s, timed = run.infer_s * tiles, f"1 of {tiles}, x {tiles}"
-        rows.append(dict(shape=[k, h, w], box_s=box_s, epoch_s=run.train_s / args.timed_epochs,
-                         timed_epochs=args.timed_epochs, infer_s=infer_s, tiles=tiles, timed_tiles=timed,
-                         crop=list(run.crop_px)))
+        started = time.perf_counter()
+        run = aggregate_focus_volume(stack, box.index, epochs=args.epochs, device="cpu", tile_px=args.tile_px)
+        afva_s = time.perf_counter() - started
+        rows.append(dict(shape=[k, h, w], box_s=box_s, afva_s=afva_s, train_s=run.train_s, infer_s=run.infer_s,
+                         epochs=args.epochs, tiles=run.tiles, crop=list(run.crop_px)))
         print(rows[-1], flush=True)
     return dict(rows=rows, threads=torch.get_num_threads(), load=os.getloadavg()[0], machine=platform.machine())
+
+
+def _accuracy_table(rows: list[dict], label) -> list[str]:
+    """Refined RMSE (and AFVA / box), coverage, RMSE on the common points, bumpiness and raw RMSE per row."""
+    adapted = any("adapted" in r for r in rows)
+    head = ["box RMSE", "AFVA RMSE", "AFVA / box"] + (["adapted RMSE"] if adapted else []) + \
+        ["box cov.", "AFVA cov.", "common points: box / AFVA (share)", "box bump.", "AFVA bump.", "box raw",
+         "AFVA raw", "AFVA (s)"]
+    lines = ["| scene | K x H x W | " + " | ".join(head) + " |", "| --- | --- |" + " ---: |" * len(head)]
+    for r in rows:
+        b, a = r["box"], r["afva"]
+        cells = [f"{b['rmse']:.3f}", f"{a['rmse']:.3f}", f"{a['rmse'] / b['rmse']:.2f}"]
+        if adapted:
+            cells.append(f"{r['adapted']['rmse']:.3f}" if "adapted" in r else "-")
+        cells += [f"{b['coverage']:.3f}", f"{a['coverage']:.3f}",
+                  f"{r['box_both']:.3f} / {r['afva_both']:.3f} ({r['both']:.2f})", f"{b['bumpiness']:.2f}",
+                  f"{a['bumpiness']:.2f}", f"{r['box_raw']['rmse']:.3f}", f"{r['afva_raw']['rmse']:.3f}",
+                  f"{r['infer_s']:.1f}"]
+        lines.append(f"| {label(r)} | {'x'.join(map(str, r['shape']))} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _section() -> str:
     parts = {p.stem: json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
     lines = ["## AFVA (issue 6)", ""]
     measured = ", ".join(f"{name} {part.get('measured_utc', 'undated')}" for name, part in parts.items())
-    lines.append("Command: `.venv/bin/python bench/bench_afva.py {accuracy,lightfield,repeat,cost}` then `--write` "
+    lines.append("Command: `.venv/bin/python bench/bench_afva.py {accuracy,realtex,lightfield,repeat,cost} "
+                 "--threads 1` then `--write` "
                  f"(parts measured, UTC: {measured}; {platform.machine()}, "
                  "this shared 2-core CPU; no GPU was available to these sessions). Box = the default pipeline "
-                 "(Tenengrad, 5x5 box); AFVA = `aggregation=\"afva\"`; both with the same interpolation, confidence "
-                 "and refinement. See docs/afva.md.")
+                 "(Tenengrad, 5x5 box); AFVA = `aggregation=\"afva\"`, the prior of processing/afva_prior.pt "
+                 "(issue 16, bench/train_afva.py) run as trained; adapted = the prior after `--epochs` steps of "
+                 "seed 001's loss on the stack; all with the same interpolation, confidence and refinement. RMSE "
+                 "in Z steps (3 µm) on the valid points after refinement, raw = before refinement, bumpiness x100. "
+                 "See docs/afva.md.")
     if "accuracy" in parts:
         acc = parts["accuracy"]
-        lines += ["", f"Accuracy, simulated Z-sweeps ({acc['epochs']} epochs; RMSE in Z steps of 3 µm, bumpiness "
-                  "x100, refined results; raw = before refinement):", "",
-                  "| scene | K x H x W | box RMSE | AFVA RMSE | box cov. | AFVA cov. | RMSE box / AFVA on common "
-                  "points (share) | box bump. | AFVA bump. | box raw RMSE | AFVA raw RMSE | training (s) |",
-                  "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
-        for r in acc["rows"]:
-            b, a, br, ar = r["box"], r["afva"], r["box_raw"], r["afva_raw"]
-            lines.append(f"| {r['scene']} | {'x'.join(map(str, r['shape']))} | {b['rmse']:.3f} | {a['rmse']:.3f} | "
-                         f"{b['coverage']:.3f} | {a['coverage']:.3f} | {r['box_both']:.3f} / {r['afva_both']:.3f} "
-                         f"({r['both']:.2f}) | {b['bumpiness']:.2f} | {a['bumpiness']:.2f} | "
-                         f"{br['rmse']:.3f} | {ar['rmse']:.3f} | {r['train_s']:.0f} |")
+        lines += ["", f"Simulated Z-sweeps (drivers/sim, its procedural texture; {acc['epochs']} adaptation "
+                  "epochs):", ""] + _accuracy_table(acc["rows"], lambda r: r["scene"])
+    if "realtex" in parts:
+        rt = parts["realtex"]
+        lines += ["", "Real-photo scenes of bench/realtex_data.py (independent renderer; (train) = texture used to "
+                  "tune the box pipeline; none of these photos trained the prior):", ""] + \
+            _accuracy_table(rt["rows"], lambda r: f"{r['scene']} / {r['texture']}" +
+                            ("" if r["held_out"] else " (train)"))
+        held = [r for r in rt["rows"] if r["held_out"]]
+        ratio = np.array([r["afva"]["rmse"] / r["box"]["rmse"] for r in held])
+        lines += ["", f"Held-out cases: AFVA / box RMSE median {np.median(ratio):.2f}, range {ratio.min():.2f}-"
+                  f"{ratio.max():.2f}; AFVA lower on {int((ratio < 1).sum())} of {len(held)}, at least 15 % "
+                  f"lower on {int((ratio <= 0.85).sum())}."]
     if "lightfield" in parts:
         lf = parts["lightfield"]
         b, a = lf["box"], lf["afva"]
         lines += ["", f"Refocused light-field stack ({'x'.join(map(str, lf['stack']))} planes x px, truncated "
-                  f"pyramids 40 µm high, 100 µm pitch, {lf['epochs']} epochs; errors in planes of {lf['plane_um']:.2f} µm):", "",
+                  f"pyramids 40 µm high, 100 µm pitch, {lf['epochs']} epochs; errors in planes of "
+                  f"{lf['plane_um']:.2f} µm):", "",
                   "| aggregation | RMSE (planes) | coverage | bumpiness |", "| --- | ---: | ---: | ---: |",
                   f"| box | {b['rmse']:.3f} | {b['coverage']:.3f} | {b['bumpiness']:.2f} |",
                   f"| AFVA | {a['rmse']:.3f} | {a['coverage']:.3f} | {a['bumpiness']:.2f} |",
@@ -241,26 +299,24 @@ def _section() -> str:
     if "repeat" in parts:
         rp = parts["repeat"]
         lines += ["", f"Repeatability (seed 001 Fig. 8): {rp['scene']} {'x'.join(map(str, rp['shape']))}, "
-                  f"{rp['runs']} runs with fresh noise, AFVA retrained from scratch each run ({rp['epochs']} "
-                  "epochs, new initial weights): mean per-pixel standard deviation over the points valid in all "
-                  "runs.", "", "| aggregation | mean std (µm) | valid in all runs |", "| --- | ---: | ---: |"]
-        for key in ("box", "afva"):
-            lines.append(f"| {key} | {rp[key]['std_um']:.4f} | {rp[key]['always']:.3f} |")
+                  f"{rp['runs']} runs with fresh sensor noise; the prior as trained, and adapted for "
+                  f"{rp['epochs']} epochs with a new adaptation seed each run: mean per-pixel standard deviation "
+                  "over the points valid in all runs.", "", "| aggregation | mean std (µm) | valid in all runs |",
+                  "| --- | ---: | ---: |"]
+        for key in ("box", "afva", "adapted"):
+            if key in rp:
+                lines.append(f"| {key} | {rp[key]['std_um']:.4f} | {rp[key]['always']:.3f} |")
     if "cost" in parts:
         c = parts["cost"]
-        lines += ["", f"Cost on the CPU ({c['threads']} torch threads, load average {c['load']:.1f} while "
-                  "measuring): an epoch is one Adam step on a random crop (all slices); 100-epoch training "
-                  "extrapolated from the timed epochs; inference over all tiles, or one tile-with-halo region "
-                  "timed and counted for every tile (an upper bound: border tiles are smaller). Ratio = AFVA (100 epochs + "
-                  "inference) / box pipeline on the same stack in the same run.", "",
-                  "| volume | box pipeline (s) | crop | s / epoch (epochs timed) | 100 epochs (s, extrap.) | tiles "
-                  "(timed) | inference (s) | ratio |", "| --- | ---: | --- | ---: | ---: | --- | ---: | ---: |"]
+        lines += ["", f"Cost on the CPU ({c['threads']} torch thread(s), load average {c['load']:.1f} while "
+                  f"measuring): AFVA = features, {c['rows'][0]['epochs']} adaptation epochs and tiled inference "
+                  "(256 px tiles) of the aggregation alone; box = the whole box pipeline on the same stack in the "
+                  "same run.", "",
+                  "| volume | box pipeline (s) | AFVA (s) | of which adaptation (s) | tiles | ratio |",
+                  "| --- | ---: | ---: | ---: | ---: | ---: |"]
         for r in c["rows"]:
-            total = 100 * r["epoch_s"] + r["infer_s"]
-            lines.append(f"| {'x'.join(map(str, r['shape']))} | {r['box_s']:.2f} | {'x'.join(map(str, r['crop']))} "
-                         f"| {r['epoch_s']:.1f} ({r['timed_epochs']}) | {100 * r['epoch_s']:.0f} | {r['tiles']} "
-                         f"({r['timed_tiles']}) | "
-                         f"{r['infer_s']:.1f} | {total / r['box_s']:.0f} |")
+            lines.append(f"| {'x'.join(map(str, r['shape']))} | {r['box_s']:.2f} | {r['afva_s']:.1f} | "
+                         f"{r['train_s']:.1f} | {r['tiles']} | {r['afva_s'] / r['box_s']:.1f} |")
         lines.append("")
         lines.append("Seed 001 reports 0.827 s per inference on an RTX 2080; no GPU figure could be measured here.")
     return "\n".join(lines) + "\n"
@@ -268,16 +324,16 @@ def _section() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("part", nargs="?", choices=["accuracy", "lightfield", "repeat", "cost"])
+    parser.add_argument("part", nargs="?", choices=["accuracy", "realtex", "lightfield", "repeat", "cost"])
     parser.add_argument("--write", action="store_true", help="write docs/benchmarks.md from the stored parts")
-    parser.add_argument("--epochs", type=int, default=100)
+    parser.add_argument("--epochs", type=int, default=0, help="adaptation epochs (0: the prior alone)")
+    parser.add_argument("--quick", action="store_true", help="realtex: one held-out texture per scene")
     parser.add_argument("--size", type=int, default=40, help="lateral size of the simulated scenes, px")
     parser.add_argument("--runs", type=int, default=10)
     parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES, help="accuracy scenes")
     parser.add_argument("--scene", default="truncated_pyramids", choices=SCENES, help="repeatability scene")
     parser.add_argument("--lf-shape", type=int, default=300, help="light-field frame side, px")
     parser.add_argument("--lf-planes", type=int, default=16)
-    parser.add_argument("--timed-epochs", type=int, default=2)
     parser.add_argument("--tile-px", type=int, default=256)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args()

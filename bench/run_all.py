@@ -29,7 +29,7 @@ BENCHMARKS: dict[str, list[list[str]]] = {
     "lightfield": [["--repeats", "3", "--threads", "2"]],
     "service": [["--repeat", "5"]],
     "superres": [["--threads", "2", "--repeat", "3", "--bursts", "10"]],
-    "afva": [["accuracy"], ["lightfield"], ["repeat"], ["cost"], ["--write"]],
+    "afva": [["accuracy"], ["realtex"], ["lightfield"], ["repeat"], ["cost"], ["--write"]],
     "stop_latency": [["--seconds", "10"]],
     "store": [["--rounds", "15", "--jobs", "200", "--postgres", "--write"]],
     "load": [["--clients", "50", "--seconds", "30"]],

@@ -1,137 +1,102 @@
-"""Adaptive focus volume aggregation (AFVA): a small CNN trained without ground truth for each measured sample.
+"""Adaptive focus volume aggregation (AFVA): a small CNN that aggregates the focus volume, trained once as a prior.
 
-Seed 001 (Gao & Cheung, Sensors 2023) replaces the box aggregation of the focus volume by a network that takes the
-focus stack itself, measures focus with learnable filters guided by the Sobel measure, sweeps the focus volume with
-1-D kernels along x and y and aggregates it with two parallel stacks of 3-D convolutions (one dilated). The network
-is trained for the sample at hand only: its soft-argmax depth is pulled towards the coarse winner-take-all depth
-``X0`` of box aggregation (identical-distribution loss) and made smooth (smoothness loss).
+Seed 001 (Gao & Cheung, Sensors 2023) replaces the box aggregation of the focus volume by a network trained, for
+each measured sample, without ground truth. On this project's CPUs that per-sample training cannot converge in the
+time a measurement can afford (docs/afva.md: 25 min for 32 x 256 x 256, and repeated runs disagree by 1.3 µm), so
+the network here is a *prior*: trained once, with ground truth, on simulated Z-sweeps over many real photographs
+(bench/train_afva.py; the weights ship in ``afva_prior.pt`` next to this module, with the command, seed, time and
+torch version that made them). A measurement runs it forward; optionally it is adapted to the sample for a few
+epochs with the seed's unsupervised loss.
 
-Layers (seed 001 Sect. 2.2, Sect. 3; ``C`` = ``channels``, 8 by default; ReLU after every layer but the last of a
-block):
+Input (:func:`focus_features`): the logarithm of the Tenengrad focus measure averaged over 5 x 5 px (the box
+pipeline's own volume) and over 15 x 15 px (more context for weak texture), each shifted so that its maximum over
+depth is 0 (so the input does not depend on the texture's contrast).
 
-- learnable focus filters: a 3x3 convolution 1 -> C, five residual 3x3 group convolutions with eight groups
-  (each feature map filtered on its own) and a 1x1 convolution C -> 1;
-- Sobel guidance: the Tenengrad energy ``Gx^2 + Gy^2`` of the slice, through a 3x3 convolution 1 -> C, one
-  residual 3x3 layer and a 1x1 convolution C -> 1, which brings it to the scale of the learnable measure; the two
-  measures are added pixel by pixel;
-- line sweeping: two layers of 1-D kernels of size 3 along x and, in parallel, along y (1 -> C -> C), fused by
-  1x1 ("fully connected") layers 2C -> C -> 1;
-- aggregation: two sub-networks of seven 3x3x3 convolutions over (depth, y, x), 1 -> C, five C -> C, C -> 1, one
-  plain and one with dilation 3; their outputs are concatenated and fused by 1x1x1 convolutions 2 -> C -> 1 into
-  the aggregated focus volume (logits over depth).
+Network (:class:`AfvaNet`, ``C`` = 8 channels): a 3x3x3 convolution 2 -> C, four residual blocks of separable
+convolutions (a 1x3x3 spatial convolution with dilation 1, 2, 4 and 8, then a 3x1x1 one along depth), a 1x1x1
+convolution C -> 1 that starts at zero and is added to the 5 x 5 input: the untrained network is exactly box
+aggregation, and the prior learns corrections on top of it. Output: logits over depth, whose softmax is the
+aggregated focus volume; :mod:`processing.sff` takes its winner-take-all slice, interpolates it with the same
+three-point Gaussian and refines it as for box aggregation.
 
-Training (per sample, Kaiming-normal initialisation, Adam): the depth of the network is the expectation of the slice
-index under the Gumbel-softmax over depth (temperature 1), ``X^r = sum_k k p_k``; the loss is ([1]_ eq. 2-4)
+Prior training (bench/train_afva.py) minimises the cross-entropy between the softmax over depth and a Gaussian of
+one slice around the true depth (whose three-point Gaussian fit is the true depth), plus the L1 error of that fit
+at the winning slice, on textured pixels.
+
+Adaptation (``epochs`` > 0; seed 001 Sect. 2.2, eq. 2-4): Adam steps on random lateral crops with the loss
 
     L = mean |alpha eps + X^r - X0~| + beta (mean |d/dx X^r| + mean |d/dy X^r|)
 
-with ``eps ~ N(0, 1)`` drawn anew in every epoch, alpha = 0.25 and beta = 1.0, depths in slice-index units, and
-``X0~`` the box winner-take-all index resampled at a random sub-pixel shift (bilinear) in every epoch, the seed's
-"resampled via interpolation to simulate the coarse distribution". At inference the output is the softmax over
-depth, whose winner-take-all slice is the depth; :mod:`processing.sff` then applies the same sub-step
-interpolation, all-in-focus image and guided-filter refinement as for box aggregation.
+where ``X^r`` is the expected slice index under the Gumbel-softmax over depth, ``X0~`` the box winner-take-all
+resampled at a random sub-pixel shift, ``eps ~ N(0, 1)``; alpha = 0.25, beta = 1.0, depths in slice units.
 
-Memory and time are bounded by cropping and tiling (the seed works on whole volumes): an epoch is one Adam step on
-one random lateral crop of ``train_crop_px`` (all slices; the whole volume when it is smaller), and inference runs
-on lateral tiles of ``tile_px`` with a halo of :data:`HALO_PX` pixels, wider than the network's receptive field, so
-tiled and whole-volume inference agree to float rounding.
+Memory is bounded by tiling: inference runs on lateral tiles of ``tile_px`` with a halo of :data:`HALO_PX`, wider
+than the receptive field, so tiled and whole-volume inference agree to float rounding.
 
 References
 ----------
 .. [1] S. Gao, C. F. Cheung, "Autostereoscopic 3D measurement based on adaptive focus volume aggregation",
        Sensors 23 (2023) 9419, Sect. 2.1-2.2 (network, eq. 1-4) and Sect. 3 (settings).
 .. [2] E. Jang, S. Gu, B. Poole, "Categorical reparameterization with Gumbel-softmax", ICLR 2017.
-.. [3] K. He, X. Zhang, S. Ren, J. Sun, "Delving deep into rectifiers", ICCV 2015 (Kaiming initialisation).
+.. [3] F. Yu, V. Koltun, "Multi-scale context aggregation by dilated convolutions", ICLR 2016.
+.. [4] S. Pertuz, D. Puig, M. A. Garcia, "Analysis of focus measure operators for shape-from-focus",
+       Pattern Recognition 46 (2013) 1415-1432 (Tenengrad).
 """
 
 from __future__ import annotations
 
+import pickle
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from processing._box import box_mean
 from processing.focus import check_image, intensity_scale, sobel_energy
 
-# Lateral receptive-field radius of the network: 6 (focus filters) + 2 (line sweeping) + 21 (dilated 3-D
-# sub-network) = 29 px; the tile halo is a little wider.
-HALO_PX = 32
-_DILATION = 3
-
-
-def _conv2d(c_in: int, c_out: int, kernel: tuple[int, int], groups: int = 1) -> nn.Conv2d:
-    return nn.Conv2d(c_in, c_out, kernel, padding=(kernel[0] // 2, kernel[1] // 2), groups=groups)
-
-
-class _Residual(nn.Module):
-    """``x + relu(conv(x))``."""
-
-    def __init__(self, conv: nn.Module) -> None:
-        super().__init__()
-        self.conv = conv
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + F.relu(self.conv(x))
-
-
-def _aggregation_branch(channels: int, dilation: int) -> nn.Sequential:
-    layers: list[nn.Module] = [nn.Conv3d(1, channels, 3, padding=dilation, dilation=dilation), nn.ReLU()]
-    for _ in range(5):
-        layers += [nn.Conv3d(channels, channels, 3, padding=dilation, dilation=dilation), nn.ReLU()]
-    layers.append(nn.Conv3d(channels, 1, 3, padding=dilation, dilation=dilation))
-    return nn.Sequential(*layers)
+PRIOR_PATH = Path(__file__).with_name("afva_prior.pt")
+"""The trained prior's weights and the record of how they were made (bench/train_afva.py)."""
+FOCUS_WINDOWS = (5, 15)
+"""Windows (px) of the Tenengrad means that are the network's input channels; the first is the box pipeline's."""
+DILATIONS = (1, 2, 4, 8)
+# Lateral receptive-field radius: 1 (first 3x3x3 layer) + 1 + 2 + 4 + 8 (dilated blocks) = 16 px on the features;
+# the tile halo is that (the features themselves are computed on the whole frame, so they need none).
+HALO_PX = 16
+# Focus values are floored at this fraction of the stack's mean before the logarithm: a flat, noiseless pixel
+# would otherwise give log(0); it is far below the focus of 8-bit sensor noise (~1e-2 of a textured mean).
+_FLOOR = np.float32(1e-4)
 
 
 class AfvaNet(nn.Module):
-    """The aggregation network of seed 001 (Fig. 3); see the module docstring for the layers.
+    """The aggregation network (see the module docstring for the layers).
 
-    ``forward(images, sobel)`` takes two (K, H, W) tensors, the normalised slices and the logarithm of their
-    normalised Sobel energy, and returns (K, H, W) logits over depth.
-
-    With ``skip=True`` the Sobel block, the line sweeping and the aggregation are residual (each adds its output
-    to its input) and the last layer of each of them starts at zero, so the untrained network's volume is the log
-    Sobel measure and training learns the aggregation on top of it. ``skip=False`` is the seed's plain stack,
-    whose Kaiming-initialised output carries no focus information at the start (see docs/afva.md for what 100
-    epochs make of each).
+    ``forward(features)`` takes a (F, K, H, W) tensor of :func:`focus_features` and returns (K, H, W) logits over
+    depth: the first feature plus a learned correction, which is zero before training.
     """
 
-    def __init__(self, channels: int = 8, skip: bool = True) -> None:
+    def __init__(self, channels: int = 8, n_features: int = len(FOCUS_WINDOWS)) -> None:
         super().__init__()
-        self.skip = bool(skip)
         c = channels
-        self.focus = nn.Sequential(_conv2d(1, c, (3, 3)), nn.ReLU(),
-                                   *[_Residual(_conv2d(c, c, (3, 3), groups=8)) for _ in range(5)],
-                                   nn.Conv2d(c, 1, 1))
-        self.sobel = nn.Sequential(_conv2d(1, c, (3, 3)), nn.ReLU(), _Residual(_conv2d(c, c, (3, 3))),
-                                   nn.Conv2d(c, 1, 1))
-        self.sweep_x = nn.Sequential(_conv2d(1, c, (1, 3)), nn.ReLU(), _conv2d(c, c, (1, 3)), nn.ReLU())
-        self.sweep_y = nn.Sequential(_conv2d(1, c, (3, 1)), nn.ReLU(), _conv2d(c, c, (3, 1)), nn.ReLU())
-        self.sweep_fuse = nn.Sequential(nn.Conv2d(2 * c, c, 1), nn.ReLU(), nn.Conv2d(c, 1, 1))
-        self.plain = _aggregation_branch(c, 1)
-        self.dilated = _aggregation_branch(c, _DILATION)
-        self.fuse = nn.Sequential(nn.Conv3d(2, c, 1), nn.ReLU(), nn.Conv3d(c, 1, 1))
+        self.head = nn.Conv3d(n_features, c, 3, padding=1)
+        self.lateral = nn.ModuleList([nn.Conv3d(c, c, (1, 3, 3), padding=(0, d, d), dilation=(1, d, d))
+                                      for d in DILATIONS])
+        self.depth = nn.ModuleList([nn.Conv3d(c, c, (3, 1, 1), padding=(1, 0, 0)) for _ in DILATIONS])
+        self.tail = nn.Conv3d(c, 1, 1)
+        nn.init.zeros_(self.tail.weight)
+        nn.init.zeros_(self.tail.bias)
 
-    def last_layers(self) -> list[nn.Module]:
-        """The layers that close a residual path (zero at the start with ``skip``)."""
-        return [self.focus[-1], self.sobel[-1], self.sweep_fuse[-1], self.fuse[-1]]
-
-    def forward(self, images: torch.Tensor, sobel: torch.Tensor) -> torch.Tensor:
-        # Slices are a batch for the 2-D stages, then one single-channel volume for the 3-D ones.
-        s = sobel[:, None]
-        measure = self.focus(images[:, None]) + self.sobel(s) + (s if self.skip else 0)
-        swept = self.sweep_fuse(torch.cat([self.sweep_x(measure), self.sweep_y(measure)], dim=1))
-        if self.skip:
-            swept = swept + measure
-        volume = swept[:, 0][None, None]
-        out = self.fuse(torch.cat([self.plain(volume), self.dilated(volume)], dim=1))
-        if self.skip:
-            out = out + volume
-        return out[0, 0]
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        x = features[None]
+        h = F.relu(self.head(x))
+        for lateral, depth in zip(self.lateral, self.depth):
+            h = h + F.relu(depth(F.relu(lateral(h))))
+        return (x[:, 0] + self.tail(h)[:, 0])[0]
 
 
 @dataclass
@@ -144,13 +109,15 @@ class AfvaResult:
         (K, H, W) float32 aggregated focus volume: the softmax over depth of the network's output; its
         winner-take-all slice is the AFVA depth.
     losses
-        Training loss of every epoch.
+        Adaptation loss of every epoch (empty without adaptation).
     train_s, infer_s
-        Wall time of training and of inference, s.
+        Wall time of adaptation and of inference (features included), s.
     device
         Where it ran (``'cpu'``, ``'cuda:0'``, ...).
     crop_px, tiles
-        Lateral (rows, cols) of the training crop and the number of inference tiles.
+        Lateral (rows, cols) of the adaptation crop and the number of inference tiles.
+    options
+        The options used and the prior's record (``prior``: how its weights were made).
     """
 
     volume: np.ndarray
@@ -180,23 +147,51 @@ def resolve_device(device: str) -> torch.device:
     return dev
 
 
-def _positive_int(name: str, value, minimum: int = 1) -> int:
+def _int_at_least(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 
 
-def _prepare(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Slices standardised over the whole stack, and the log of their Sobel energy divided by its mean (global
-    statistics, so that every training crop and inference tile sees the same scale). The log makes the softmax
-    over depth of the Sobel measure its normalised focus curve."""
-    images = stack.astype(np.float32) * np.float32(intensity_scale(stack.dtype))
-    images -= images.mean()
-    images /= max(float(images.std()), 1e-12)
-    sobel = np.stack([sobel_energy(im) for im in images])
-    sobel /= max(float(sobel.mean()), 1e-12)
-    # Floor far below the mean energy: flat, noiseless pixels would otherwise give log(0).
-    return images, np.log(sobel + np.float32(1e-4))
+def focus_features(stack: np.ndarray) -> np.ndarray:
+    """The network's input: log Tenengrad means over :data:`FOCUS_WINDOWS`, each with its maximum over depth at 0.
+
+    Parameters
+    ----------
+    stack : (K, H, W) ndarray of uint8, uint16, float32 or float64
+        Z-sweep slices or refocused planes, in depth order.
+
+    Returns
+    -------
+    (len(FOCUS_WINDOWS), K, H, W) float32 ndarray
+
+    Raises
+    ------
+    ValueError
+        For a stack that is not a finite 3-D array of a supported dtype (the message names ``stack``).
+    """
+    check_image(stack, "stack", 3)
+    scale = np.float32(intensity_scale(stack.dtype))
+    energy = np.stack([sobel_energy(im.astype(np.float32) * scale) for im in stack])
+    out = np.empty((len(FOCUS_WINDOWS), *stack.shape), np.float32)
+    for i, window in enumerate(FOCUS_WINDOWS):
+        focus = np.stack([box_mean(e, window) for e in energy])
+        focus /= max(float(focus.mean()), 1e-30)
+        np.log(focus + _FLOOR, out=out[i])
+        out[i] -= out[i].max(axis=0, keepdims=True)
+    return out
+
+
+def load_prior(path: str | Path = PRIOR_PATH) -> tuple[AfvaNet, dict]:
+    """The trained prior: an :class:`AfvaNet` in eval mode and its record (command, seed, time, torch version,
+    training textures, loss). ``ValueError`` naming ``path`` if it holds no AFVA prior."""
+    try:
+        saved = torch.load(Path(path), map_location="cpu", weights_only=True)
+        net = AfvaNet(int(saved["record"]["channels"]))
+        net.load_state_dict(saved["state_dict"])
+    except (OSError, EOFError, KeyError, RuntimeError, TypeError, pickle.UnpicklingError) as exc:
+        raise ValueError(f"path {str(path)!r} holds no AFVA prior: {exc}") from None
+    return net.eval(), dict(saved["record"])
 
 
 @contextmanager
@@ -214,21 +209,36 @@ def _deterministic():
         torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = cudnn
 
 
-def _init_weights(net: AfvaNet, generator: torch.Generator) -> None:
-    for module in net.modules():
-        if isinstance(module, (nn.Conv2d, nn.Conv3d)):
-            nn.init.kaiming_normal_(module.weight, nonlinearity="relu", generator=generator)
-            nn.init.zeros_(module.bias)
-    if net.skip:
-        for module in net.last_layers():
-            nn.init.zeros_(module.weight)
-
-
-def _soft_depth(logits: torch.Tensor, gumbel: torch.Tensor | None) -> torch.Tensor:
-    """Expected slice index under the (Gumbel-)softmax over depth, temperature 1."""
+def soft_depth(logits: torch.Tensor, gumbel: torch.Tensor | None = None) -> torch.Tensor:
+    """Expected slice index under the (Gumbel-)softmax over depth (dim 0), temperature 1."""
     p = torch.softmax(logits if gumbel is None else logits + gumbel, dim=0)
     k = torch.arange(logits.shape[0], dtype=logits.dtype, device=logits.device)
-    return torch.einsum("k,khw->hw", k, p)
+    return torch.einsum("k,k...->...", k, p)
+
+
+def gaussian_fit_depth(logits: torch.Tensor) -> torch.Tensor:
+    """Winner-take-all slice plus the three-point Gaussian offset of the softmax at it, in slice units, as
+    :mod:`processing.sff` interpolates (a Gaussian on the softmax is a parabola on the logits); differentiable
+    in the logits, the winner taken as given. Winners at the first or last slice keep their index."""
+    k_slices = logits.shape[0]
+    win = logits.detach().argmax(dim=0, keepdim=True).clamp(1, k_slices - 2)
+    lo, mid, hi = (logits.gather(0, win + d)[0] for d in (-1, 0, 1))
+    curvature = (lo - 2 * mid + hi).clamp(max=-1e-6)
+    offset = ((lo - hi) / (2 * curvature)).clamp(-1.0, 1.0)
+    return win[0].to(logits.dtype) + offset
+
+
+def prior_loss(logits: torch.Tensor, truth_index: torch.Tensor, mask: torch.Tensor,
+               sigma_slices: float = 1.0, fit_weight: float = 0.5) -> torch.Tensor:
+    """The prior's training loss on one volume (bench/train_afva.py): cross-entropy of the softmax over depth
+    against a Gaussian of ``sigma_slices`` around ``truth_index`` (H, W) plus ``fit_weight`` times the L1 error of
+    :func:`gaussian_fit_depth`, both averaged over ``mask`` (H, W bool: the pixels whose depth texture shows)."""
+    k = torch.arange(logits.shape[0], dtype=logits.dtype, device=logits.device)[:, None, None]
+    target = torch.softmax(-0.5 * ((k - truth_index) / sigma_slices) ** 2, dim=0)
+    cross_entropy = -(target * torch.log_softmax(logits, dim=0)).sum(dim=0)
+    fit = (gaussian_fit_depth(logits) - truth_index).abs()
+    weight = mask.to(logits.dtype)
+    return ((cross_entropy + fit_weight * fit) * weight).sum() / weight.sum().clamp(min=1.0)
 
 
 def _resampled(x0: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
@@ -245,39 +255,37 @@ def _tiles(n: int, core: int) -> list[tuple[int, int]]:
     return [(a, min(a + core, n)) for a in range(0, n, core)]
 
 
-def aggregate_focus_volume(stack: np.ndarray, initial_index: np.ndarray, *, epochs: int = 100,
-                           channels: int = 8, alpha: float = 0.25, beta: float = 1.0, learning_rate: float = 1e-3,
-                           seed: int = 0, device: str = "auto", train_crop_px: int = 128, tile_px: int = 256,
-                           skip: bool = True, progress: Callable[[float, float], None] | None = None) -> AfvaResult:
-    """Train the AFVA network on one focus stack and return its aggregated focus volume.
+def aggregate_focus_volume(stack: np.ndarray, initial_index: np.ndarray, *, epochs: int = 0,
+                           alpha: float = 0.25, beta: float = 1.0, learning_rate: float = 1e-4, seed: int = 0,
+                           device: str = "auto", train_crop_px: int = 128, tile_px: int = 256,
+                           prior: str | Path = PRIOR_PATH,
+                           progress: Callable[[float, float], None] | None = None) -> AfvaResult:
+    """Aggregate a focus stack's focus volume with the AFVA prior, adapted to the stack for ``epochs`` steps.
 
     Parameters
     ----------
     stack : (K, H, W) ndarray of uint8, uint16, float32 or float64
         Z-sweep slices or refocused light-field planes, in depth order.
     initial_index : (H, W) array_like of int or float
-        The coarse depth ``X0`` in slice-index units, 0..K-1: the winner-take-all slice of box aggregation.
-    epochs : int, default 100
-        Training epochs, each one Adam step on one random crop (seed 001: 100).
-    channels : int, default 8
-        Feature channels of every layer (seed 001: 8); a multiple of the eight groups of the focus filters.
+        The coarse depth ``X0`` in slice-index units, 0..K-1 (the box winner-take-all slice), the target of the
+        adaptation loss.
+    epochs : int, default 0
+        Adaptation epochs, each one Adam step on one random crop; 0 runs the prior as it is (deterministic).
     alpha, beta : float, default 0.25, 1.0
         Noise scale of the identical-distribution loss and weight of the smoothness loss ([1]_ eq. 2-4).
-    learning_rate : float, default 1e-3
-        Adam step size.
+    learning_rate : float, default 1e-4
+        Adam step size of the adaptation.
     seed : int, default 0
-        Seeds the initial weights, the Gumbel and loss noise, the crops and the resampling of ``X0``: the same
-        seed and input give the same volume on the same device.
+        Seeds the adaptation's crops, Gumbel and loss noise and resampling of ``X0`` (no effect with
+        ``epochs=0``): the same seed and input give the same volume on the same device.
     device : str, default 'auto'
         ``'auto'`` (CUDA when present, else CPU), ``'cpu'``, ``'cuda'`` or ``'cuda:N'``.
     train_crop_px : int, default 128
-        Side of the random lateral crop of each training step (all slices), which bounds training memory and
-        time per epoch; a smaller volume is used whole.
+        Side of the random lateral crop of each adaptation step (all slices); a smaller volume is used whole.
     tile_px : int, default 256
         Side of the lateral inference tiles (plus a halo of :data:`HALO_PX` on each side), which bounds memory.
-    skip : bool, default True
-        Residual paths that carry the Sobel measure to the output (see :class:`AfvaNet`); False is the seed's
-        plain network.
+    prior : path, default :data:`PRIOR_PATH`
+        The weights to start from (:func:`load_prior`).
     progress : callable, optional
         Called as ``progress(fraction, eta_s)`` after every epoch and at the end: the fraction of the work done
         and an estimate of the seconds left (remaining epochs at the mean epoch time so far, plus inference
@@ -286,20 +294,20 @@ def aggregate_focus_volume(stack: np.ndarray, initial_index: np.ndarray, *, epoc
     Returns
     -------
     AfvaResult
-        ``volume`` (K, H, W) float32 softmax over depth, training losses, timings, device, crop and tile count.
+        ``volume`` (K, H, W) float32 softmax over depth, adaptation losses, timings, device, crop and tile count.
 
     Raises
     ------
     ValueError
         For a stack that is not a finite (K, H, W) array of a supported dtype or has fewer than 3 slices, an
-        ``initial_index`` of another shape or outside 0..K-1 or not finite, a non-positive ``epochs``,
-        ``train_crop_px`` or ``tile_px``, ``channels`` not a multiple of 8, a negative ``alpha``/``beta``, a
-        non-positive ``learning_rate``, or an unknown or unavailable device. The message names the argument.
+        ``initial_index`` of another shape or outside 0..K-1 or not finite, a negative ``epochs``, a
+        ``train_crop_px`` or ``tile_px`` under 8, a negative ``alpha``/``beta``, a non-positive
+        ``learning_rate``, an unknown or unavailable device, or a ``prior`` that holds no prior. The message
+        names the argument.
 
     References
     ----------
-    .. [1] S. Gao, C. F. Cheung, Sensors 23 (2023) 9419, Sect. 2.2, eq. 1-4; Sect. 3 (alpha, beta, channels,
-           epochs, Kaiming initialisation).
+    .. [1] S. Gao, C. F. Cheung, Sensors 23 (2023) 9419, Sect. 2.2, eq. 1-4; Sect. 3 (alpha, beta).
     """
     check_image(stack, "stack", 3)
     k_slices, h, w = stack.shape
@@ -313,33 +321,28 @@ def aggregate_focus_volume(stack: np.ndarray, initial_index: np.ndarray, *, epoc
     x0 = x0.astype(np.float32)
     if not np.isfinite(x0).all() or x0.min() < 0 or x0.max() > k_slices - 1:
         raise ValueError(f"initial_index must be finite slice indices in 0..{k_slices - 1}")
-    epochs = _positive_int("epochs", epochs)
-    channels = _positive_int("channels", channels, 8)
-    if channels % 8:
-        raise ValueError(f"channels must be a multiple of the 8 groups of the focus filters, got {channels}")
-    train_crop_px = _positive_int("train_crop_px", train_crop_px, 8)
-    tile_px = _positive_int("tile_px", tile_px, 8)
+    epochs = _int_at_least("epochs", epochs, 0)
+    train_crop_px = _int_at_least("train_crop_px", train_crop_px, 8)
+    tile_px = _int_at_least("tile_px", tile_px, 8)
     for name, value in (("alpha", alpha), ("beta", beta)):
         if not float(value) >= 0:
             raise ValueError(f"{name} must be >= 0, got {value!r}")
     if not float(learning_rate) > 0:
         raise ValueError(f"learning_rate must be positive, got {learning_rate!r}")
     dev = resolve_device(device)
-    options = dict(epochs=epochs, channels=channels, alpha=float(alpha), beta=float(beta),
-                   learning_rate=float(learning_rate), seed=int(seed), train_crop_px=train_crop_px, tile_px=tile_px,
-                   skip=bool(skip))
+    net, record = load_prior(prior)
+    options = dict(epochs=epochs, alpha=float(alpha), beta=float(beta), learning_rate=float(learning_rate),
+                   seed=int(seed), train_crop_px=train_crop_px, tile_px=tile_px, prior=record)
 
-    images_np, sobel_np = _prepare(stack)
+    started = time.perf_counter()
+    features_np = focus_features(stack)
+    features_s = time.perf_counter() - started
     with _deterministic():
         gen = torch.Generator().manual_seed(int(seed))
-        net = AfvaNet(channels, skip)
-        _init_weights(net, gen)
         net.to(dev)
-        images, sobel = torch.from_numpy(images_np).to(dev), torch.from_numpy(sobel_np).to(dev)
+        features = torch.from_numpy(features_np).to(dev)
         x0_t = torch.from_numpy(x0).to(dev)
         crop = (min(train_crop_px, h), min(train_crop_px, w))
-        optimiser = torch.optim.Adam(net.parameters(), lr=float(learning_rate))
-
         tiles = [(r, c) for r in _tiles(h, tile_px) for c in _tiles(w, tile_px)]
         infer_px = sum((min(r[1] + HALO_PX, h) - max(r[0] - HALO_PX, 0)) *
                        (min(c[1] + HALO_PX, w) - max(c[0] - HALO_PX, 0)) for r, c in tiles)
@@ -349,7 +352,9 @@ def aggregate_focus_volume(stack: np.ndarray, initial_index: np.ndarray, *, epoc
 
         losses: list[float] = []
         started = time.perf_counter()
-        net.train()
+        if epochs:
+            optimiser = torch.optim.Adam(net.parameters(), lr=float(learning_rate))
+            net.train()
         for epoch in range(epochs):
             r0 = int(torch.randint(0, h - crop[0] + 1, (1,), generator=gen))
             c0 = int(torch.randint(0, w - crop[1] + 1, (1,), generator=gen))
@@ -357,8 +362,7 @@ def aggregate_focus_volume(stack: np.ndarray, initial_index: np.ndarray, *, epoc
             eps = torch.randn(crop, generator=gen)
             shift = torch.rand(2, generator=gen) - 0.5
             window = (slice(r0, r0 + crop[0]), slice(c0, c0 + crop[1]))
-            logits = net(images[:, window[0], window[1]], sobel[:, window[0], window[1]])
-            depth = _soft_depth(logits, -torch.log(-torch.log(u)).to(dev))
+            depth = soft_depth(net(features[:, :, window[0], window[1]]), -torch.log(-torch.log(u)).to(dev))
             target = _resampled(x0_t[window], shift.to(dev))
             loss_id = (alpha * eps.to(dev) + depth - target).abs().mean()
             loss_smooth = (depth[:, 1:] - depth[:, :-1]).abs().mean() + (depth[1:] - depth[:-1]).abs().mean()
@@ -379,10 +383,10 @@ def aggregate_focus_volume(stack: np.ndarray, initial_index: np.ndarray, *, epoc
             for (r_a, r_b), (c_a, c_b) in tiles:
                 ra, rb = max(r_a - HALO_PX, 0), min(r_b + HALO_PX, h)
                 ca, cb = max(c_a - HALO_PX, 0), min(c_b + HALO_PX, w)
-                logits = net(images[:, ra:rb, ca:cb], sobel[:, ra:rb, ca:cb])
+                logits = net(features[:, :, ra:rb, ca:cb])
                 p = torch.softmax(logits, dim=0)[:, r_a - ra:r_b - ra, c_a - ca:c_b - ca]
                 volume[:, r_a:r_b, c_a:c_b] = p.cpu().numpy()
-        infer_s = time.perf_counter() - started
+        infer_s = time.perf_counter() - started + features_s
     if progress is not None:
         progress(1.0, 0.0)
     return AfvaResult(volume=volume, losses=losses, train_s=train_s, infer_s=infer_s, device=str(dev),

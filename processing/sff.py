@@ -647,9 +647,9 @@ class FocusAccumulator:
                            scale=scale, rejection=rejection)
 
     def _fill_from_half(self, depth: np.ndarray, sigma: np.ndarray, scale: np.ndarray, rejection: np.ndarray) -> None:
-        """Give the points that the finer scales found too weak or too uncertain (not those out of range, off the
-        surface or at a jump) the half-resolution pipeline's height and uncertainty, where it measured them: linear
-        between its points, only where all four are valid. In place."""
+        """Give the points that the finer scales found too weak to measure (``_HALF_FILLS``; not those out of range,
+        off the surface, at a jump or inconsistent with their neighbours) the half-resolution pipeline's height and
+        uncertainty, where it measured them and their eight neighbours: linear between its points. In place."""
         weak = np.isin(rejection, _HALF_FILLS)
         if not weak.any():
             return

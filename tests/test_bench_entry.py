@@ -39,5 +39,6 @@ def test_list_prints_the_commands_and_runs_nothing():
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["bench/bench_focus.py --write", "bench/bench_afva.py accuracy",
-                                        "bench/bench_afva.py lightfield", "bench/bench_afva.py repeat",
-                                        "bench/bench_afva.py cost", "bench/bench_afva.py --write"]
+                                        "bench/bench_afva.py realtex", "bench/bench_afva.py lightfield",
+                                        "bench/bench_afva.py repeat", "bench/bench_afva.py cost",
+                                        "bench/bench_afva.py --write"]
