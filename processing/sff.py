@@ -372,7 +372,7 @@ DEFAULTS: dict[str, Any] = dict(
     measure="tenengrad", window=5, interpolation="gaussian", interp_step=1,
     confidence_window=15, min_confidence=0.0, max_uncertainty_um=None, refine=True, guided_radius=8,
     guided_eps=0.05, guided_subsample=4,
-    outlier_steps=1.0, discontinuity_steps=2.5, aggregation="box", afva_epochs=100, afva_seed=0, afva_device="auto",
+    outlier_steps=1.0, discontinuity_steps=2.5, aggregation="box", afva_epochs=0, afva_seed=0, afva_device="auto",
 )
 """The options of :func:`shape_from_focus` and :class:`FocusAccumulator` with their defaults: the one source the
 job specs' unset options fall back to and their descriptions quote (api_schemas.jobs)."""
@@ -406,8 +406,8 @@ def _check_options(options: dict[str, Any]) -> dict[str, Any]:
     if opts["aggregation"] not in AGGREGATIONS:
         raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {opts['aggregation']!r}")
     e = opts["afva_epochs"]
-    if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 1:
-        raise ValueError(f"afva_epochs must be a positive integer, got {e!r}")
+    if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 0:
+        raise ValueError(f"afva_epochs must be an integer >= 0, got {e!r}")
     if isinstance(opts["afva_seed"], bool) or not isinstance(opts["afva_seed"], (int, np.integer)):
         raise ValueError(f"afva_seed must be an integer, got {opts['afva_seed']!r}")
     if opts["aggregation"] == "afva":
@@ -679,9 +679,10 @@ class FocusAccumulator:
                                 gaussian=self.options["interpolation"] == "gaussian")
 
     def _afva_tracker(self, progress) -> tuple[_PeakTracker, dict[str, Any]]:
-        """Peak tracker over the AFVA volume, the network trained on the kept slices with the box winner-take-all
-        as its coarse depth X0 (seed 001 Sect. 2.1). The confidence stays the box focus curve's: it says whether
-        the point has texture to measure, which aggregation cannot create."""
+        """Peak tracker over the AFVA volume: the prior run on the kept slices (adapted first, with the box
+        winner-take-all as its coarse depth X0, seed 001 Sect. 2.1, when ``afva_epochs`` > 0). The confidence
+        stays the box focus curve's: it says whether the point has texture to measure, which aggregation cannot
+        create."""
         from processing.afva import aggregate_focus_volume
 
         opts = self.options
@@ -692,7 +693,8 @@ class FocusAccumulator:
         for k in range(stack.shape[0]):
             tr.add(res.volume[k], stack[k])
         info = dict(method="afva", train_s=res.train_s, infer_s=res.infer_s, device=res.device,
-                    crop_px=list(res.crop_px), tiles=res.tiles, final_loss=res.losses[-1], **res.options)
+                    crop_px=list(res.crop_px), tiles=res.tiles, final_loss=res.losses[-1] if res.losses else None,
+                    **res.options)
         return tr, info
 
 
@@ -848,14 +850,14 @@ def shape_from_focus(stack: np.ndarray, z_um: Any, *, progress: Callable[[float,
         window of the jump are removed; None keeps them.
     aggregation : {'box', 'afva'}, default 'box'
         How the focus volume is aggregated before the winner-take-all: the ``window`` box, or the adaptive focus
-        volume aggregation network of seed 001, trained on this stack without ground truth with the box
-        winner-take-all as its coarse depth (:func:`processing.afva.aggregate_focus_volume`; interpolation,
-        all-in-focus image, confidence and refinement are the same). AFVA keeps the whole stack in memory and
-        costs seconds to minutes of training (see docs/afva.md).
-    afva_epochs : int, default 100
-        AFVA training epochs (seed 001: 100).
+        volume aggregation network (seed 001) as a prior trained on simulated sweeps, optionally adapted to this
+        stack with the box winner-take-all as its coarse depth (:func:`processing.afva.aggregate_focus_volume`;
+        interpolation, all-in-focus image, confidence and refinement are the same). AFVA keeps the whole stack
+        in memory and costs seconds (see docs/afva.md).
+    afva_epochs : int, default 0
+        AFVA adaptation epochs on this stack; 0 runs the prior as trained.
     afva_seed : int, default 0
-        Seed of the AFVA weights and training noise; the same seed gives the same result on the same device.
+        Seed of the AFVA adaptation's noise and crops; the same seed gives the same result on the same device.
     afva_device : str, default 'auto'
         ``'auto'`` (CUDA when present, else CPU), ``'cpu'``, ``'cuda'`` or ``'cuda:N'``.
     progress : callable, optional
