@@ -25,6 +25,7 @@ import tifffile
 from api_schemas.evaluation import EvaluationStep, Tolerance
 from processing.evaluation import evaluate, judge
 from processing.x3p import X3pSurface, read_x3p
+from service import storage
 from service.files import DataDir, write_json
 from service.pipeline import HeightMap
 
@@ -76,16 +77,20 @@ class NoHeightMap(ValueError):
     """The job has no height map to evaluate (it failed, is still running, or measured none)."""
 
 
-def load_height_map(data: DataDir, job_id: str) -> HeightMap:
+def load_height_map(data: DataDir, job_id: str, recorded: Mapping[str, str]) -> HeightMap:
     """A finished job's height map as its result files keep it: ``depth.x3p`` (heights and spacing) and, where the
-    method gave one, ``uncertainty.tiff``."""
-    results = data.results(job_id)
-    path = results / HEIGHT_MAP_FILE
-    if not path.is_file():
+    method gave one, ``uncertainty.tiff``. ``recorded`` is the job's results index (name -> SHA-256): each file is
+    checked against it, and taken from the object store when this instance has no (good) copy, as a download is
+    (:func:`service.storage.local_copy`)."""
+    if HEIGHT_MAP_FILE not in recorded:
         raise NoHeightMap(f"job {job_id} has no {HEIGHT_MAP_FILE} to evaluate")
-    uncertainty = results / UNCERTAINTY_FILE
-    return square_pixels(read_x3p(path),
-                         tifffile.imread(uncertainty).astype(np.float64) if uncertainty.is_file() else None)
+
+    def result(name: str) -> Path:
+        return storage.local_copy(data, f"{storage.job_prefix(job_id)}/results/{name}", recorded[name])
+
+    uncertainty = result(UNCERTAINTY_FILE) if UNCERTAINTY_FILE in recorded else None
+    return square_pixels(read_x3p(result(HEIGHT_MAP_FILE)),
+                         None if uncertainty is None else tifffile.imread(uncertainty).astype(np.float64))
 
 
 def save(data: DataDir, job_id: str, record: dict) -> dict:

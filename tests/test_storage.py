@@ -110,6 +110,16 @@ def test_a_download_comes_from_the_bucket_once_the_local_copy_is_gone(head, swee
         recorded["depth.tiff"]
 
 
+def test_a_job_is_evaluated_again_from_the_bucket_once_the_local_copy_is_gone(head, sweep):
+    server, client = head
+    steps = [{"id": "s", "kind": "areal", "parameters": ["Sa", "Sq"]}]
+    here = client.evaluate_job(sweep.id, steps)
+    shutil.rmtree(server.data_dir / "jobs" / sweep.id / "results", ignore_errors=True)
+    again = client.evaluate_job(sweep.id, steps)  # depth.x3p and uncertainty.tiff fetched and checked first
+    assert [(c.name, c.value) for c in again.characteristics] == [(c.name, c.value) for c in here.characteristics]
+    assert again.height_map == here.height_map and again.id == here.id + 1
+
+
 def test_an_object_corrupted_in_the_bucket_is_refused(head, sweep, s3, bucket):  # noqa: F811
     server, client = head
     key = f"plant/cell-1/jobs/{sweep.id}/results/confidence.tiff"

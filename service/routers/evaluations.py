@@ -10,10 +10,10 @@ from fastapi import APIRouter, Depends, Path, Response
 from api_schemas import JobState
 from api_schemas.common import error_responses
 from api_schemas.evaluation import JobEvaluation, JobEvaluationCreate, JobEvaluationList
-from service import evaluations, executor
+from service import evaluations, executor, storage
 from service.deps import Service, operator, service, viewer
 from service.errors import ApiError
-from service.routers.jobs import job_or_404
+from service.routers.jobs import LOCAL_COPY_BAD, STORE_FAILED, job_or_404
 from service.store import KeyRecord
 
 router = APIRouter(prefix="/jobs", tags=["evaluations"])
@@ -25,7 +25,7 @@ def _resource(record: dict) -> JobEvaluation:
 
 @router.post("/{job_id}/evaluations", status_code=201, response_model=JobEvaluation,
              summary="Evaluate a finished job's height map again and keep the result",
-             responses=error_responses(401, 403, 404, 409, 422, 503))
+             responses={**error_responses(401, 403, 404, 409, 422, 503), **STORE_FAILED, **LOCAL_COPY_BAD})
 def create_evaluation(job_id: str, body: JobEvaluationCreate, response: Response,
                       key: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> JobEvaluation:
     """Runs `evaluation` on the job's `depth.x3p` (with `uncertainty.tiff` where the job has one) as a program
@@ -37,9 +37,12 @@ def create_evaluation(job_id: str, body: JobEvaluationCreate, response: Response
         raise ApiError(409, f"job {job_id} has {job.state}, not succeeded: there is no height map to evaluate",
                        field="job_id")
     try:
-        height_map = evaluations.load_height_map(svc.data, job_id)
+        height_map = evaluations.load_height_map(svc.data, job_id,
+                                                 {r.name: r.sha256 for r in svc.store.results(job_id)})
     except evaluations.NoHeightMap as exc:
         raise ApiError(409, str(exc), field="job_id") from None
+    except storage.StorageError as exc:
+        raise ApiError(500 if svc.data.storage.url is None else 502, str(exc), field="job_id") from None
     run = executor.request_runner(svc.instrument.config.processing, f"evaluation-{job_id}")
     try:
         outcome = run(evaluations.evaluate_height_map, height_map, body.evaluation, body.tolerances)

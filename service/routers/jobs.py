@@ -27,6 +27,9 @@ STORE_FAILED = {502: {"model": ErrorResponse, "description": "The `[storage]` ob
                                                             "wrong object: unreachable, the object missing, or its "
                                                             "bytes not matching the recorded SHA-256 (`detail` names "
                                                             "the store or the object)."}}
+LOCAL_COPY_BAD = {500: {"model": ErrorResponse, "description": "The data directory's copy of a result does not "
+                                                             "match its recorded SHA-256 and there is no object "
+                                                             "store to take it from."}}
 KEEPALIVE_S = 15.0
 MAX_OFFSET = 2**31 - 1
 """Largest ``offset`` of a job list: SQLite overflows past 2**63 - 1, and no instrument keeps 2**31 jobs."""
@@ -231,10 +234,7 @@ def results(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(
 @router.get("/{job_id}/results/{name}", summary="Download one result file",
             responses={200: {"content": {"application/octet-stream": {}},
                              "description": "The file; `ETag` is its SHA-256, checked before it is sent."},
-                       **error_responses(401, 404, 422), **STORE_FAILED,
-                       500: {"model": ErrorResponse, "description": "The data directory's copy does not match its "
-                                                                    "recorded SHA-256 and there is no object store "
-                                                                    "to take it from."}})
+                       **error_responses(401, 404, 422), **STORE_FAILED, **LOCAL_COPY_BAD})
 def download(job_id: str, name: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> FileResponse:
     job_or_404(svc, job_id)
     try:
