@@ -27,10 +27,10 @@ import tifffile
 
 from api_schemas.programs import ProgramDefinition
 from drivers.config import ProcessingConfig
+from processing.x3p import read_x3p
 from service.acquire import JobCancelled
-from service.evaluations import evaluate_height_map, load_height_map
+from service.evaluations import evaluate_height_map, square_pixels
 from service.executor import TOPIC, WAITING_PHASE, DaskExecutor, ExecutorError
-from service.files import DataDir
 from tests.test_api_support import REPO, ServerProcess, wait_for, write_config
 
 pytest.importorskip("distributed")
@@ -145,13 +145,17 @@ def test_a_programs_evaluation_and_a_job_evaluation_run_on_the_cluster(server, c
     assert _ran_on_cluster(cluster, f"omm3d-evaluate_height_map-{run.id}-")  # the measurement stayed on the head
     again = client.evaluate_job(run.id, PROGRAM["evaluation"], tolerances=PROGRAM["tolerances"])
     assert _ran_on_cluster(cluster, f"omm3d-evaluate_height_map-evaluation-{run.id}-")
-    # The same numbers as this process's evaluation of the run's files, and as the run's own evaluation of the map
-    # it measured (the one depth.x3p keeps).
+    # The same numbers as this process's evaluation of the run's files. The run evaluated the map it measured, not
+    # the one depth.x3p keeps (metres in float64; the two differed in one run of this module, not in others), so
+    # its step is held to the depth map's own precision: float32 eps at 30 um is 1.9e-6 um; 1e-5 um is five of it.
     definition = ProgramDefinition.model_validate(PROGRAM)
-    here = evaluate_height_map(load_height_map(DataDir(server.data_dir), run.id), definition.evaluation,
-                               definition.tolerances)
+    results = _results(server, run.id)
+    kept = square_pixels(read_x3p(results / "depth.x3p"), tifffile.imread(results / "uncertainty.tiff").astype(float))
+    here = evaluate_height_map(kept, definition.evaluation, definition.tolerances)
     assert [c.model_dump(mode="json") for c in again.characteristics] == here.characteristics
-    assert [c.model_dump(mode="json") for c in run.characteristics] == here.characteristics
+    [measured], [expected] = run.characteristics, here.characteristics
+    assert (measured.name, measured.verdict) == (expected["name"], expected["verdict"]) == ("step.height", "ok")
+    assert abs(measured.value - expected["value"]) < 1e-5, (measured, expected)
     assert again.verdict == run.verdict == here.verdict == "ok"
 
 
