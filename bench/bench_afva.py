@@ -261,10 +261,10 @@ def _accuracy_table(rows: list[dict], label) -> list[str]:
 def _section() -> str:
     parts = {p.stem: json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
     lines = ["## AFVA (issue 6)", ""]
-    measured = ", ".join(f"{name} {part.get('measured_utc', 'undated')}" for name, part in parts.items())
-    lines.append("Command: `.venv/bin/python bench/bench_afva.py {accuracy,realtex,lightfield,repeat,cost} "
-                 "--threads 1` then `--write` "
-                 f"(parts measured, UTC: {measured}; {platform.machine()}, "
+    measured = "; ".join(f"`{part.get('command', name)}` {part.get('measured_utc', 'undated')}"
+                         for name, part in parts.items())
+    lines.append(f"Commands (UTC): {measured}; then `.venv/bin/python bench/bench_afva.py --write` "
+                 f"({platform.machine()}, "
                  "this shared 2-core CPU; no GPU was available to these sessions). Box = the default pipeline "
                  "(Tenengrad, 5x5 box); AFVA = `aggregation=\"afva\"`, the prior of processing/afva_prior.pt "
                  "(issue 16, bench/train_afva.py) run as trained; adapted = the prior after `--epochs` steps of "
@@ -278,7 +278,8 @@ def _section() -> str:
     if "realtex" in parts:
         rt = parts["realtex"]
         lines += ["", "Real-photo scenes of bench/realtex_data.py (independent renderer; (train) = texture used to "
-                  "tune the box pipeline; none of these photos trained the prior):", ""] + \
+                  "tune the box pipeline; none of these photos trained the prior; AFVA (s) = features + inference, "
+                  "one thread, while another benchmark shared the two cores):", ""] + \
             _accuracy_table(rt["rows"], lambda r: f"{r['scene']} / {r['texture']}" +
                             ("" if r["held_out"] else " (train)"))
         held = [r for r in rt["rows"] if r["held_out"]]
@@ -342,6 +343,7 @@ def main() -> None:
     if args.part:
         out = globals()[f"part_{args.part}"](args)
         out["measured_utc"] = f"{datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M}"
+        out["command"] = ".venv/bin/python bench/bench_afva.py " + " ".join(sys.argv[1:])
         RESULTS.mkdir(exist_ok=True)
         tmp = RESULTS / f"{args.part}.json.tmp"
         tmp.write_text(json.dumps(out, indent=1))
