@@ -33,7 +33,7 @@ def test_uncertainty_follows_texture_and_depth_order_on_a_real_bracket(bracket):
     assert [v for v, _ in quintiles] == sorted(v for v, _ in quintiles)
     assert quintiles[4][1] < 0.8 * quintiles[1][1]
     # Three frames: a point's own curve is located only when it is sharpest in the middle frame; one that peaks at
-    # an end is out of range (26 % measured) or, where a coarser scale's curve peaks inside, takes that height.
+    # an end is out of range (27 % measured) or, where a coarser scale's curve peaks inside, takes that height.
     assert np.all(res.scale[res.valid & (res.index != 1)] >= 1)
     assert 0.15 < np.mean(res.rejection == REJECTION["out_of_range"]) < 0.4
     # Depth order: the foreground (bottom sixth of the image) is in focus nearer (a smaller frame number) than the
@@ -47,7 +47,7 @@ def test_uncertainty_follows_texture_and_depth_order_on_a_real_bracket(bracket):
 
 def test_disjoint_pixels_agree_within_their_uncertainty(bracket):
     # The even and the odd pixels of the same frames: independent sensor noise, one scene. The uncertainty must
-    # not be smaller than this noise-only difference says (measured: all of 282 808 common points within twice the
+    # not be smaller than this noise-only difference says (measured: all of 286 423 common points within twice the
     # combined sigma, median |difference| 0.17 sigma; the model's scene terms, which the two halves share, keep it
     # conservative here). 0.95 is the share a calibrated Gaussian sigma would give.
     a, b = (shape_from_focus(bracket.stack(2, phase), bracket.z) for phase in ((0, 0), (1, 1)))
