@@ -77,6 +77,34 @@ def test_an_unreachable_scheduler_fails_the_step_naming_it(monkeypatch):
     dask.close()
 
 
+def test_a_job_evaluation_without_its_cluster_is_a_503_naming_the_scheduler(tmp_path):
+    # The Z-sweep stays in the head's process; the evaluation of its height map goes through the seam, to a
+    # scheduler that is not there.
+    from service.client import ApiError, Client
+    from tests.test_api_support import ServerProcess, write_config
+
+    address = f"tcp://127.0.0.1:{free_port()}"  # nothing listens there
+    config = write_config(tmp_path / "head.toml")
+    config.write_text(config.read_text() + f'[processing]\naddress = "{address}"\n', encoding="utf-8")
+    server = ServerProcess(tmp_path / "data", config).start()
+    try:
+        with Client(server.url, server.key, timeout_s=60) as client:
+            sweep = client.wait(client.submit({"kind": "zsweep", "z_um": [0, 10, 20, 30, 40],
+                                               "outputs": ["sff"]}).id)
+            assert sweep.state == "succeeded", sweep.error
+            step = {"id": "step", "kind": "step_height",
+                    "reference": {"shape": "rectangle", "unit": "px", "x": 5, "y": 10, "width": 60, "height": 100},
+                    "measure": {"shape": "rectangle", "unit": "px", "x": 95, "y": 10, "width": 60, "height": 100}}
+            with pytest.raises(ApiError) as refused:
+                client.evaluate_job(sweep.id, [step])
+            assert refused.value.status == 503
+            assert refused.value.detail.startswith(f"the evaluation could not run: the Dask scheduler at {address} "
+                                                   "is not reachable: "), refused.value.detail
+            assert client.evaluations(sweep.id) == []  # nothing kept
+    finally:
+        server.stop()
+
+
 @pytest.mark.parametrize("section, error", [
     ('address = "http://scheduler:8786"', "processing.address: 'http://scheduler:8786' is not a Dask scheduler "
                                           "address (tcp://host:8786 or tls://host:8786)"),

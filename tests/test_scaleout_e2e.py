@@ -24,6 +24,7 @@ import json
 import os
 import signal
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -92,16 +93,19 @@ def instances(tmp_path_factory, database, s3, bucket, cluster):  # noqa: F811
               f'[processing]\naddress = "{cluster.address}"\n')
     store = f'[jobstore]\nurl = "{database}"\nlease_s = {LEASE_S}\n'
     head = ServerProcess(root / "head-data", _config(
-        root / "head.toml", shared + store + 'head = "h1"\ninstance = "head-1"\n')).start()
+        root / "head.toml", shared + store + 'head = "h1"\ninstance = "head-1"\n'))
+    farm = ServerProcess(root / "farm-data", _config(
+        root / "farm.toml", shared.replace("[processing]\n", "[processing]\nconcurrency = 2\n") + store +
+        'head = "cell-2"\ninstance = "farm-1"\nhardware = false\n'))
+    # Started at once (each migrates the shared database under its advisory lock, so either may be first).
+    with ThreadPoolExecutor(2) as pool:
+        starts = [pool.submit(server.start) for server in (head, farm)]
     try:
-        farm = ServerProcess(root / "farm-data", _config(
-            root / "farm.toml", shared.replace("[processing]\n", "[processing]\nconcurrency = 2\n") + store +
-            'head = "cell-2"\ninstance = "farm-1"\nhardware = false\n')).start()
-        try:
-            yield head, farm
-        finally:
-            farm.stop()
+        for start in starts:
+            start.result()
+        yield head, farm
     finally:
+        farm.stop()
         head.stop()
 
 
