@@ -1,23 +1,20 @@
 """Processing on a Dask cluster against in-process processing (issue 15).
 
-Two services run at once on bench_service.py's realistic simulated head (768x576 Mono8), each on its own data
-directory with one 35-slice Z-sweep of its own: one processes in its own process (the default), the other names a
-local ``dask scheduler`` with ``dask worker`` processes (``[processing] address``). Every job reprocesses a sweep
-(``sff`` + ``eff``, default options); the two are measured in alternation, so the machine's changing load falls on
-both alike.
+Two services run at once on bench_service.py's simulated head (Mono8, 768x576 unless ``--width``/``--height`` say
+less), each on its own data directory with one 35-slice Z-sweep of its own: one processes in its own process (the
+default: one offline job at a time), the other names a local ``dask scheduler`` with ``dask worker`` processes
+(``[processing] address``, ``concurrency = 2``: two offline jobs at once, each step a task). Every job reprocesses
+a sweep (``sff`` + ``eff``, default options).
 
-* Per-job latency through the service: ``POST`` of one reprocess to ``succeeded`` (HTTP, queue, processing, 7
-  result files, followed over SSE), median of ``--repeat``; the difference is the cluster path's per-job overhead.
-* A batch of ``--jobs`` reprocess jobs submitted at once to each service: time to the first result and to the last.
-  One service instance runs one offline job at a time (its offline worker thread), so a second Dask worker does not
-  shorten this batch; several processing-only instances (``[jobstore]`` on PostgreSQL) are what fan jobs out.
-* The fan-out itself: ``--jobs`` processing steps (:func:`service.kinds.offline.process_stack`) submitted at once
-  through :class:`service.executor.DaskExecutor` from as many threads (what as many service instances do), on one
-  worker and then on two (one thread each), each run right after the same steps run one after the other in this
-  process (the baseline): throughput ratios.
+* Per-job overhead of the cluster path: ``POST`` of one reprocess to ``succeeded`` (HTTP, queue, processing, the
+  result files, followed over SSE), the two services in alternation, median of ``--repeat``.
+* Throughput: ``--jobs`` reprocess jobs submitted at once, to the in-process service (the baseline), to the
+  cluster's with one worker, then with a second worker joined, then to the in-process service again (so a drift
+  of the machine's load shows): jobs per second from the first ``POST`` to the last job's ``finished_at``, and
+  the time to the first result.
 
-Run: ``.venv/bin/python bench/bench_cluster.py [--jobs 10] [--repeat 3]``; writes the "Processing on a Dask
-cluster" section of docs/benchmarks.md (``--no-write``: print only).
+Run: ``.venv/bin/python bench/bench_cluster.py [--jobs 50] [--repeat 3] [--width 768 --height 576]``; writes the
+"Processing on a Dask cluster" section of docs/benchmarks.md (``--no-write``: print only).
 """
 
 from __future__ import annotations
@@ -28,7 +25,6 @@ import platform
 import statistics
 import sys
 import tempfile
-import threading
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -38,24 +34,23 @@ sys.path.insert(0, str(REPO))
 
 from bench_service import CONFIG, SPEC  # noqa: E402
 from benchdoc import write_section  # noqa: E402
-from drivers.config import ProcessingConfig  # noqa: E402
 from service.client import Client  # noqa: E402
-from service.executor import DaskExecutor  # noqa: E402
-from service.kinds.offline import process_stack  # noqa: E402
-from api_schemas import ProcessingOptions  # noqa: E402
-from tests.dask_support import Cluster, Job  # noqa: E402
+from tests.dask_support import Cluster  # noqa: E402
 from tests.test_api_support import ServerProcess  # noqa: E402
 
 OUTPUTS = ["sff", "eff"]
+CONCURRENCY = 2
+"""The cluster service's ``[processing] concurrency``: as many offline jobs at once as the cluster has workers."""
 
 
 def note(what: str) -> None:
     print(f"{time.strftime('%H:%M:%S')} {what}", file=sys.stderr, flush=True)
 
 
-def serve(tmp: Path, data: Path, address: str | None) -> ServerProcess:
+def serve(tmp: Path, data: Path, head: str, address: str | None) -> ServerProcess:
     config = tmp / f"{data.name}.toml"
-    config.write_text(CONFIG + (f'[processing]\naddress = "{address}"\n' if address else ""), encoding="utf-8")
+    processing = f'[processing]\naddress = "{address}"\nconcurrency = {CONCURRENCY}\n' if address else ""
+    config.write_text(head + processing, encoding="utf-8")
     return ServerProcess(data, config).start()
 
 
@@ -82,135 +77,108 @@ def one_job(server: ServerProcess, source: str) -> float:
 
 
 def batch(server: ServerProcess, source: str, jobs: int) -> tuple[float, float]:
-    """(first, last) result of ``jobs`` reprocess jobs submitted at once, seconds after the first POST."""
+    """(first result, last result) of ``jobs`` reprocess jobs submitted at once, seconds after the first POST
+    (by the jobs' ``finished_at``: with concurrency they need not end in submission order)."""
     with Client(server.url, server.key, timeout_s=300) as client:
-        started = time.perf_counter()
+        started = time.time()  # the service's finished_at is this machine's clock too
         ids = [client.submit(reprocess(source)).id for _ in range(jobs)]
-        ended = []
-        for job_id in ids:  # they run in submission order
-            job = client.wait(job_id)
-            assert job.state == "succeeded", job.error
-            ended.append(time.perf_counter() - started)
+        done = [client.wait(job_id) for job_id in ids]
+    failed = [(job.id, job.error) for job in done if job.state != "succeeded"]
+    assert not failed, failed
+    ended = [job.finished_at.timestamp() - started for job in done]
     return min(ended), max(ended)
-
-
-def fan_out(executor: DaskExecutor, raw: Path, jobs: int) -> float:
-    """Seconds for ``jobs`` processing steps submitted at once from as many threads."""
-    errors: list[BaseException] = []
-
-    def step(index: int) -> None:
-        try:
-            executor.run(Job(f"j_bench{index}"), process_stack, (str(raw), None, None, OUTPUTS, ProcessingOptions(),
-                                                                 None), {}, gpu=False,
-                         progress=lambda *values: None)
-        except BaseException as exc:  # reported below
-            errors.append(exc)
-
-    threads = [threading.Thread(target=step, args=(i,)) for i in range(jobs)]
-    started = time.perf_counter()
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    if errors:
-        raise errors[0]
-    return time.perf_counter() - started
-
-
-def in_process(raw: Path, jobs: int) -> float:
-    started = time.perf_counter()
-    for _ in range(jobs):
-        process_stack(str(raw), None, None, OUTPUTS, ProcessingOptions(), None, progress=lambda *values: None)
-    return time.perf_counter() - started
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--jobs", type=int, default=10)
+    parser.add_argument("--jobs", type=int, default=50)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--width", type=int, default=768, help="sensor width of the simulated head (px)")
+    parser.add_argument("--height", type=int, default=576, help="sensor height of the simulated head (px)")
     parser.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md alone")
     args = parser.parse_args()
+    head = CONFIG.replace("sensor_width = 768", f"sensor_width = {args.width}").replace(
+        "sensor_height = 576", f"sensor_height = {args.height}")
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as name:
         tmp = Path(name)
         (tmp / "dask").mkdir()
-        cluster = Cluster(tmp / "dask")
+        cluster = Cluster(tmp / "dask", {"PYTHONPATH": str(REPO)})
         servers: list[ServerProcess] = []
         try:
-            cluster.worker("w0")
+            cluster.worker("w0", "--preload", "service.kinds.offline")  # the processing imported as it starts
             cluster.client.wait_for_workers(1, timeout=120)
-            # Both services at once, each on its data directory with its own sweep, measured in alternation so that
-            # the machine's changing load falls on both alike.
-            servers = [serve(tmp, tmp / "local", None), serve(tmp, tmp / "cluster", cluster.address)]
+            servers = [serve(tmp, tmp / "local", head, None), serve(tmp, tmp / "cluster", head, cluster.address)]
+            local, remote = servers
             sources = [sweep(server) for server in servers]
             note("one job at a time, alternating")
             single = [[one_job(server, source) for server, source in zip(servers, sources)]
                       for _ in range(args.repeat)]
-            note("batches, alternating")
-            batches = [batch(server, source, args.jobs) for server, source in zip(servers, sources)]
-            raw = tmp / "local" / "jobs" / sources[0] / "raw"
-            executor = DaskExecutor(ProcessingConfig(address=cluster.address))
-            try:
-                note("fan-out, 1 worker, alternating with in-process")
-                fan_out(executor, raw, 2)  # warm-up
-                one_worker = [(in_process(raw, args.jobs), fan_out(executor, raw, args.jobs)) for _ in range(2)]
-                cluster.worker("w1")
-                cluster.client.wait_for_workers(2, timeout=120)
-                note("fan-out, 2 workers, alternating with in-process")
-                fan_out(executor, raw, 2)  # warm-up of the new worker
-                two_workers = [(in_process(raw, args.jobs), fan_out(executor, raw, args.jobs)) for _ in range(2)]
-            finally:
-                executor.close()
+            note(f"{args.jobs} jobs in process")
+            baseline = [batch(local, sources[0], args.jobs)]
+            note(f"{args.jobs} jobs on 1 worker")
+            one_worker = batch(remote, sources[1], args.jobs)
+            cluster.worker("w1", "--preload", "service.kinds.offline")
+            cluster.client.wait_for_workers(2, timeout=120)
+            one_job(remote, sources[1])  # the new worker's first task (and a cached stack) out of the batch
+            note(f"{args.jobs} jobs on 2 workers")
+            two_workers = batch(remote, sources[1], args.jobs)
+            note(f"{args.jobs} jobs in process again")
+            baseline.append(batch(local, sources[0], args.jobs))
         finally:
             for server in servers:
                 server.stop()
             cluster.stop()
-    local_s = statistics.median(pair[0] for pair in single)
-    cluster_s = statistics.median(pair[1] for pair in single)
-    local_batch, cluster_batch = batches
-    serial_s = statistics.median([pair[0] for pair in one_worker + two_workers])
-    one_worker_s = statistics.median(pair[1] for pair in one_worker)
-    two_workers_s = statistics.median(pair[1] for pair in two_workers)
-    ratio_1 = statistics.median(a / b for a, b in one_worker)
-    ratio_2 = statistics.median(a / b for a, b in two_workers)
     load_after = os.getloadavg()[0]
     n = args.jobs
+    local_s = statistics.median(pair[0] for pair in single)
+    cluster_s = statistics.median(pair[1] for pair in single)
+    rate = {what: n / last for what, (_, last) in
+            (("in-process, before", baseline[0]), ("in-process, after", baseline[1]), ("1 worker", one_worker),
+             ("2 workers", two_workers))}
+    base_rate = statistics.mean([rate["in-process, before"], rate["in-process, after"]])
+    rows = [("in-process (default), before the cluster runs", baseline[0]),
+            (f"Dask cluster, 1 worker, concurrency {CONCURRENCY}", one_worker),
+            (f"Dask cluster, 2 workers, concurrency {CONCURRENCY}", two_workers),
+            ("in-process (default), after the cluster runs", baseline[1])]
+    names = ["in-process, before", "1 worker", "2 workers", "in-process, after"]
     lines = [
         "## Processing on a Dask cluster (issue 15)",
         "",
-        f"Command: `.venv/bin/python bench/bench_cluster.py --jobs {n} --repeat {args.repeat}` "
-        f"({datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.machine()}, {os.cpu_count()} CPUs, Python "
-        f"{platform.python_version()}, load average {load_before:.1f} at the start, {load_after:.1f} at the end).",
+        f"Command: `.venv/bin/python bench/bench_cluster.py --jobs {n} --repeat {args.repeat} --width {args.width} "
+        f"--height {args.height}` ({datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.machine()}, "
+        f"{os.cpu_count()} CPUs, Python {platform.python_version()}, load average {load_before:.1f} at the start, "
+        f"{load_after:.1f} at the end).",
         "",
-        "Reprocess (sff + eff, default options) of one 35-slice 768x576 Mono8 Z-sweep of bench_service.py's head. "
-        "Cluster: `dask scheduler` and `dask worker --nthreads 1` processes on loopback, on this same machine "
-        "(the workers read the raw stack from the shared data directory by path).",
+        f"Reprocess (sff + eff, default options) of one 35-slice {args.width}x{args.height} Mono8 Z-sweep of "
+        "bench_service.py's head. Cluster: `dask scheduler` and `dask worker --nthreads 1` processes on loopback, "
+        "on this same machine (the workers read the raw stack from the service's data directory by path)."
+        + ("" if (args.width, args.height) == (768, 576) else
+           f" Smaller than the head's 768x576 ({args.width * args.height / (768 * 576):.0%} of its pixels, about "
+           "that share of the processing) to keep the four batches within minutes on this machine."),
         "",
-        "| what | in-process (default) | Dask cluster, 1 worker | ratio |",
+        "| one reprocess job, POST to `succeeded` | in-process (default) | Dask cluster, 1 worker | ratio |",
         "| --- | ---: | ---: | ---: |",
-        f"| one reprocess job, POST to `succeeded` (median of {args.repeat}, alternating) | {local_s:.3f} s | {cluster_s:.3f} s "
-        f"| {cluster_s / local_s:.2f} |",
-        f"| {n} jobs submitted at once to one service: first result | {local_batch[0]:.3f} s | "
-        f"{cluster_batch[0]:.3f} s | {cluster_batch[0] / local_batch[0]:.2f} |",
-        f"| {n} jobs submitted at once to one service: last result | {local_batch[1]:.3f} s | "
-        f"{cluster_batch[1]:.3f} s | {cluster_batch[1] / local_batch[1]:.2f} |",
+        f"| median of {args.repeat}, the two services alternating | {local_s:.3f} s | {cluster_s:.3f} s | "
+        f"{cluster_s / local_s:.2f} |",
         "",
         f"Per-job overhead of the cluster path: {cluster_s - local_s:+.3f} s (task submission, the worker reading "
-        "the raw stack, the result's ~10 MB of arrays back to the service). One service instance runs its offline "
-        "jobs one at a time, so its batch does not get faster with more workers; fanning out takes several "
-        "processing-only instances on a shared job store:",
+        "the raw stack, the result's arrays back to the service).",
         "",
-        f"| {n} processing steps (`process_stack`) at once through `DaskExecutor`, from {n} threads | wall time "
-        "| throughput ratio |",
-        "| --- | ---: | ---: |",
-        f"| in this process, one after the other (baseline, run before each cluster run) | {serial_s:.3f} s | 1.00 |",
-        f"| 1 worker | {one_worker_s:.3f} s | {ratio_1:.2f} |",
-        f"| 2 workers | {two_workers_s:.3f} s | {ratio_2:.2f} |",
+        f"| {n} reprocess jobs submitted at once to one service | first result | last result | jobs/s | "
+        "throughput / in-process |",
+        "| --- | ---: | ---: | ---: | ---: |",
+        *(f"| {label} | {first:.2f} s | {last:.2f} s | {rate[key]:.3f} | {rate[key] / base_rate:.2f} |"
+          for (label, (first, last)), key in zip(rows, names)),
         "",
-        f"Ratios: median over two rounds of the baseline's time over the cluster's, each pair run back to back. "
-        f"2 workers against 1: {ratio_2 / ratio_1:.2f}x the throughput. On this 2-core machine, shared "
-        "with other work (see the load), the service, the scheduler and both workers compete for the same two "
-        "cores, so this is a lower bound of what workers on machines of their own give.",
+        f"Throughput ratios against the mean of the two in-process batches; 2 workers against 1: "
+        f"{rate['2 workers'] / rate['1 worker']:.2f}x; the two in-process batches differ by "
+        f"{abs(rate['in-process, after'] / rate['in-process, before'] - 1):.0%}, the machine's drift. The "
+        f"cluster's service runs {CONCURRENCY} offline jobs at once (`[processing] concurrency`): with one worker "
+        "the second job's step waits at the worker while the service writes the first one's results, with two "
+        "both steps run. On this 2-core machine, shared with other work (see the load), the services, the "
+        "scheduler and both workers compete for the same two cores, so a second worker here gives a lower bound "
+        "of what workers on machines of their own give.",
         "",
     ]
     text = "\n".join(lines)

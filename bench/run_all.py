@@ -33,7 +33,7 @@ BENCHMARKS: dict[str, list[list[str]]] = {
     "stop_latency": [["--seconds", "10"]],
     "store": [["--rounds", "15", "--jobs", "200", "--postgres", "--write"]],
     "load": [["--clients", "50", "--seconds", "30"]],
-    "cluster": [["--jobs", "4", "--repeat", "3"]],
+    "cluster": [["--jobs", "50", "--repeat", "3", "--width", "384", "--height", "288"]],
 }
 
 
