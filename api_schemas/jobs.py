@@ -143,8 +143,8 @@ class ProcessingOptions(Model):
                           "with adaptation epochs the job's progress reports `eta_s`; docs/afva.md says when it "
                           "pays).")
     afva_epochs: int | None = Field(None, ge=0, le=1000, description=f"AFVA adaptation epochs on this stack "
-                                                                      f"({SFF_DEFAULTS['afva_epochs']}: the prior as "
-                                                                      "trained); the time budget scales with it.")
+                                                                      f"({SFF_DEFAULTS['afva_epochs']}); 0: the prior "
+                                                                      "as trained; the time budget scales with it.")
     afva_seed: int | None = Field(None, ge=0, description=f"AFVA adaptation's crops and noise "
                                                           f"({SFF_DEFAULTS['afva_seed']}): the same seed and stack "
                                                           "give the same result on the same device.")
