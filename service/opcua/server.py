@@ -309,7 +309,6 @@ class OpcUaServer:
         # The state the event announces: the stored one may already be later (a job that ended since), and each
         # state is announced once.
         state = event["state"]
-        before = self._values.get("auto")
         if state == "running" and job.lane == "hardware":
             await self._set("CurrentJobId", job.id)
             await self._set("JobProgress", 0.0)
@@ -329,7 +328,9 @@ class OpcUaServer:
                 await self._set("LastJobId", job.id)
                 await self._set("LastVerdict", (job.evaluation or {}).get("verdict") or "")
             await self._result_ready(job)
-        if before == "SingleExecution" and auto == "Ready":
+        # Ready once the hardware job that ended leaves nothing to execute. Not "when this handler sees the state
+        # change": the status poll may have shown Ready already (it reads the store, which is ahead of the events).
+        if state in model.RESULT_STATES and job.lane == "hardware" and auto == "Ready":
             await self._fire("ready", job, "ready for the next job")
 
     # -- events ----------------------------------------------------------------------------------------------
