@@ -53,6 +53,11 @@ COARSE_FACTOR = 4
 # the noise. Only for frames whose half holds a coarse grid of at least 8 cells a side.
 HALF_FACTOR = 2
 _MIN_HALF_PX = 8 * COARSE_FACTOR
+# A point measured on the half-resolution coarse grid (34 px cells) fills a finer scale's gap only when its
+# uncertainty is within this share of max_uncertainty_um: on the training textures 0.9 % of those between 2/3 and 1
+# of the limit were more than 2 Z steps off (wrong peaks on the grooves' flanks, the motorcycle map's jumps)
+# against 0.2 % below; the other scales show no such rise near the limit.
+HALF_COARSE_LIMIT = 2.0 / 3.0
 
 # Focus values are floored here before the logarithm of the Gaussian fit: a perfectly flat, noiseless region has
 # a focus of exactly 0, whose log would turn the fit into inf - inf.
@@ -649,12 +654,15 @@ class FocusAccumulator:
     def _fill_from_half(self, depth: np.ndarray, sigma: np.ndarray, scale: np.ndarray, rejection: np.ndarray) -> None:
         """Give the points that the finer scales found too weak to measure (``_HALF_FILLS``; not those out of range,
         off the surface, at a jump or inconsistent with their neighbours) the half-resolution pipeline's height and
-        uncertainty, where it measured them and their eight neighbours: linear between its points. In place."""
+        uncertainty, where it measured them and their eight neighbours: linear between its points; points of its
+        coarse grid only within ``HALF_COARSE_LIMIT`` of the limit. In place."""
         weak = np.isin(rejection, _HALF_FILLS)
         if not weak.any():
             return
         half = self._half.result()
         ok = cv2.erode(half.valid.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+        # its coarse grid (scale 1 there) only within the stricter limit (see HALF_COARSE_LIMIT)
+        ok &= (half.scale != 1) | (half.uncertainty_um <= HALF_COARSE_LIMIT * half.options["max_uncertainty_um"])
         shape = depth.shape[::-1]
         up_sigma = cv2.resize(np.where(ok, half.uncertainty_um, np.inf).astype(np.float32, copy=False), shape,
                               interpolation=cv2.INTER_NEAREST)

@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench import realtex_data  # noqa: E402
 from bench.bench_realtex import near_jump  # noqa: E402
 from processing.eff import edge_from_focus  # noqa: E402
-from processing.sff import FocusAccumulator, shape_from_focus  # noqa: E402
+from processing.sff import HALF_COARSE_LIMIT, FocusAccumulator, shape_from_focus  # noqa: E402
 from processing.uncertainty import SensorNoise, unit_noise, vertex_sigma, wrong_peak_probability  # noqa: E402
 
 DZ_UM = realtex_data.DZ_UM
@@ -94,8 +94,8 @@ def test_uncertainty_is_calibrated_on_a_held_out_real_photo_scene():
     # Seeds 0-4 measured 0.973-0.983 (spread 0.01); the band is the 90-98 % goal with its top widened by
     # that spread, and twice the spread below the lowest seed.
     assert 0.95 <= within <= 0.99
-    # measured 0.582-0.592 (0.490-0.496 before the half-resolution scales): the page's smooth margins have no
-    # texture at any scale
+    # seed 0: 0.581 (0.592 before the stricter limit on the half-resolution coarse grid, 0.490 before the
+    # half-resolution scales): the page's smooth margins have no texture at any scale
     assert valid.mean() > 0.55
     assert np.mean(err > 2 * DZ_UM) < 0.005
     # NaN exactly where there is no height; the scale map says how each point was measured
@@ -104,6 +104,11 @@ def test_uncertainty_is_calibrated_on_a_held_out_real_photo_scene():
     for name, code in (("fine", 0), ("coarse", 1), ("half", 2), ("half_coarse", 3), ("invalid", 255)):
         assert counts[name] == np.count_nonzero(res.scale == code)
     assert counts["invalid"] == (~valid).sum() and counts["coarse"] > 0 and counts["half_coarse"] > 0
+    # the half-resolution coarse grid fills only within its stricter share of the limit, the half-resolution window
+    # up to the limit itself (seed 0: its largest 0.71 of it)
+    half_coarse = res.uncertainty_um[res.scale == 3]
+    assert half_coarse.max() <= HALF_COARSE_LIMIT * res.options["max_uncertainty_um"]
+    assert res.uncertainty_um[res.scale == 2].max() > HALF_COARSE_LIMIT * res.options["max_uncertainty_um"]
 
 
 def test_edge_heights_on_a_held_out_step_have_few_gross_errors():
