@@ -3,7 +3,8 @@ Dask ``distributed`` cluster (``[processing] address = "tls://scheduler:8786"``)
 
 A kind calls ``run = runner(queue, context)`` once and then ``run(fn, *args, gpu=..., progress=..., **kwargs)``
 for each processing step: ``fn`` is a module-level function of omm3d (a worker imports it by name) whose
-arguments and result pickle. ``progress`` is the service-side callback of the step; ``fn`` receives in its place a
+arguments and result pickle. A step an API request makes outside any job (a finished job's evaluation) takes its
+``run`` from ``request_runner(config, label)``. ``progress`` is the service-side callback of the step; ``fn`` receives in its place a
 callable with the same arguments that reports to it (in this process: directly; on a worker: through the
 scheduler's events, :meth:`distributed.Worker.log_event`) and raises :class:`service.acquire.JobCancelled` once the
 job is to stop, so a step stops between its slices, planes or epochs. On a cluster the cancellation travels as a

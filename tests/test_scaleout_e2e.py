@@ -105,8 +105,8 @@ def instances(tmp_path_factory, database, s3, bucket, cluster):  # noqa: F811
             start.result()
         yield head, farm
     finally:
-        farm.stop()
-        head.stop()
+        with ThreadPoolExecutor(2) as pool:  # each waits for its queue to stop: at once
+            list(pool.map(ServerProcess.stop, (farm, head)))
 
 
 def test_a_queued_job_cancelled_through_one_instance_ends_the_stream_followed_through_another(instances):
