@@ -47,7 +47,7 @@ def test_uncertainty_follows_texture_and_depth_order_on_a_real_bracket(bracket):
 
 def test_disjoint_pixels_agree_within_their_uncertainty(bracket):
     # The even and the odd pixels of the same frames: independent sensor noise, one scene. The uncertainty must
-    # not be smaller than this noise-only difference says (measured: all of 286 423 common points within twice the
+    # not be smaller than this noise-only difference says (measured: all of 285 972 common points within twice the
     # combined sigma, median |difference| 0.17 sigma; the model's scene terms, which the two halves share, keep it
     # conservative here). 0.95 is the share a calibrated Gaussian sigma would give.
     a, b = (shape_from_focus(bracket.stack(2, phase), bracket.z) for phase in ((0, 0), (1, 1)))
