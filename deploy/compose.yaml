@@ -85,14 +85,18 @@ services:
 
   worker-cpu:
     <<: *dask-worker
-    command: ["worker", "tls://scheduler:8786", "--nthreads", "1", "--no-dashboard"]
+    # --preload: the processing (torch with it) is imported as the worker starts, so one that joins or that its
+    # nanny restarts after a crash is ready when it registers (docs/scale-out.md).
+    command: ["worker", "tls://scheduler:8786", "--nthreads", "1", "--no-dashboard",
+              "--preload", "service.kinds.offline"]
     deploy: {replicas: 2}
 
   worker-gpu:
     <<: *dask-worker
     # Takes the steps tagged resources={"GPU": 1} (AFVA training, light-field depth, MAP/network super-resolution).
     # The image's torch is the CPU build: a GPU worker's image installs a CUDA build of torch 2.13.0 instead.
-    command: ["worker", "tls://scheduler:8786", "--nthreads", "1", "--resources", "GPU=1", "--no-dashboard"]
+    command: ["worker", "tls://scheduler:8786", "--nthreads", "1", "--resources", "GPU=1", "--no-dashboard",
+              "--preload", "service.kinds.offline"]
     deploy:
       resources:
         reservations:
@@ -118,7 +122,8 @@ services:
 
   farm:
     # A processing-only instance ([jobstore] hardware = false): takes process/reprocess jobs of every head, whose raw
-    # data it reads from the object store ([storage] url, the same as the head's).
+    # data it reads from the object store ([storage] url, the same as the head's). farm.toml's [processing]
+    # concurrency = 3, about the cluster's worker count, so one instance keeps every worker busy.
     <<: *image
     command: ["serve", "--config", "/etc/omm3d/farm.toml", "--host", "0.0.0.0", "--data-dir", "/data/farm"]
     depends_on: [db, scheduler, objects]

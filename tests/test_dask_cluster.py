@@ -297,3 +297,24 @@ def test_a_closed_client_is_replaced_at_the_next_step(cluster, executor):
     executor.client().close()
     assert Running(executor, Job("j_reconnect"), 1).result(60) in {"cpu-0", "cpu-1"}
     assert executor.client().status == "running"
+
+
+def test_the_compose_file_starts_workers_as_the_tests_do():
+    """deploy/compose.yaml is not run here (no container engine); its workers are held to what the cluster tests
+    run: the Dask configuration that unsets Dask's MALLOC_TRIM_THRESHOLD_, one thread, and the processing preloaded
+    as the end-to-end test's workers have it (tests/test_scaleout_e2e.py)."""
+    import yaml
+
+    compose = yaml.safe_load((REPO / "deploy" / "compose.yaml").read_text(encoding="utf-8"))
+    services = compose["services"]
+    assert {"db", "objects", "scheduler", "worker-cpu", "worker-gpu", "head", "farm"} <= set(services)
+    for name in ("worker-cpu", "worker-gpu"):
+        worker = services[name]
+        command = worker["command"]
+        assert worker["entrypoint"] == ["dask"] and command[:2] == ["worker", "tls://scheduler:8786"], name
+        assert command[command.index("--nthreads") + 1] == "1", name
+        assert command[command.index("--preload") + 1] == "service.kinds.offline", name
+        assert worker["environment"]["DASK_CONFIG"] == "/etc/dask" and "./dask:/etc/dask:ro" in worker["volumes"]
+    assert "--resources" in services["worker-gpu"]["command"] and "--resources" not in services["worker-cpu"][
+        "command"]
+    assert "8786" not in str(services["scheduler"].get("ports", ""))  # never an open scheduler
