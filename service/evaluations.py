@@ -2,20 +2,19 @@
 
 A program run evaluates its measurement as it finishes (:mod:`service.kinds.program`); a finished job's height
 map can be evaluated again later, with other steps or tolerances, by ``POST /api/v1/jobs/{id}/evaluations`` — the
-dashboard saves its step measurement that way. Each such evaluation is kept as its own file::
-
-    DATA_DIR/jobs/ID/evaluations/0001.json, 0002.json ...
-
-numbered in the order they were made, never changed afterwards, each naming who made it and when.
+dashboard saves its step measurement that way. Each such evaluation is a row of the job store
+(:meth:`service.store.Store.add_evaluation`), numbered 1, 2 ... within its job in the order they were made, never
+changed afterwards, each naming who made it and when. With a shared job store (``[jobstore] url`` on PostgreSQL)
+every instance lists the same evaluations under the same numbers, whichever instance saved them; they go with the
+job's record when it is deleted. (The releases before schema version 6 kept them as files,
+``DATA_DIR/jobs/ID/evaluations/0001.json`` ...; each instance moves its own into the store at its first start,
+:func:`service.store.schema.evaluations_from_files`.)
 """
 
 from __future__ import annotations
 
-import json
 import math
-import threading
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -26,14 +25,14 @@ from api_schemas.evaluation import EvaluationStep, Tolerance
 from processing.evaluation import evaluate, judge
 from processing.x3p import X3pSurface, read_x3p
 from service import storage
-from service.files import DataDir, write_json
+from service.files import DataDir
 from service.pipeline import HeightMap
+from service.store import EvaluationRecord, Store, utc
 
 HEIGHT_MAP_FILE = "depth.x3p"
 UNCERTAINTY_FILE = "uncertainty.tiff"
-EVALUATIONS_DIR = "evaluations"
 MAX_EVALUATIONS = 9999
-_numbering = threading.Lock()  # two saves of one job must not take the same number
+"""A job's saved evaluations are numbered 1 to this (four digits, as the files of the releases before kept them)."""
 
 
 @dataclass(frozen=True)
@@ -93,25 +92,25 @@ def load_height_map(data: DataDir, job_id: str, recorded: Mapping[str, str]) -> 
                          None if uncertainty is None else tifffile.imread(uncertainty).astype(np.float64))
 
 
-def save(data: DataDir, job_id: str, record: dict) -> dict:
-    """Keep ``record`` as the job's next evaluation; returns it with its ``id`` (1, 2, ...)."""
-    folder = data.job(job_id) / EVALUATIONS_DIR
-    with _numbering:
-        folder.mkdir(parents=True, exist_ok=True)
-        number = 1 + max((int(p.stem) for p in folder.glob("[0-9][0-9][0-9][0-9].json")), default=0)
-        if number > MAX_EVALUATIONS:
-            raise ValueError(f"job {job_id} already keeps {MAX_EVALUATIONS} evaluations")
-        saved = {"id": number, **record, "created_at": datetime.now(timezone.utc).isoformat()}
-        write_json(folder / f"{number:04d}.json", saved)
-    return saved
+def save(store: Store, job_id: str, record: dict, created_by: str) -> dict | None:
+    """Keep ``record`` as the job's next evaluation, made now by ``created_by``; returns the API's record of it (with
+    its ``id``, 1, 2 ...), or ``None`` if the job is gone. :class:`service.store.TooManyEvaluations` (a
+    ``ValueError``) once it keeps :data:`MAX_EVALUATIONS`."""
+    saved = store.add_evaluation(job_id, record, created_by, most=MAX_EVALUATIONS)
+    return None if saved is None else _api(saved)
 
 
-def saved(data: DataDir, job_id: str) -> list[dict]:
+def saved(store: Store, job_id: str) -> list[dict]:
     """The job's kept evaluations, oldest first."""
-    folder = data.job(job_id) / EVALUATIONS_DIR
-    return [json.loads(path.read_text(encoding="utf-8")) for path in sorted(folder.glob("[0-9][0-9][0-9][0-9].json"))]
+    return [_api(record) for record in store.evaluations(job_id)]
 
 
-def saved_one(data: DataDir, job_id: str, number: int) -> dict | None:
-    path: Path = data.job(job_id) / EVALUATIONS_DIR / f"{number:04d}.json"
-    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+def saved_one(store: Store, job_id: str, number: int) -> dict | None:
+    record = store.evaluation(job_id, number)
+    return None if record is None else _api(record)
+
+
+def _api(saved: EvaluationRecord) -> dict:
+    """The fields of :class:`api_schemas.evaluation.JobEvaluation` but its ``url``."""
+    return {"id": saved.number, "job": saved.job_id, **saved.record, "created_at": utc(saved.created_at),
+            "created_by": saved.created_by}

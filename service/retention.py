@@ -11,8 +11,8 @@ sweep could otherwise take one in progress, on storage shared with another insta
 What refers to what: a ``reprocess`` job reads another job's raw data, a ``process`` job or a program run on an
 upload reads that upload. While such a job is queued or running, what it reads is not deleted (409 through the
 API, skipped by retention). Once it has finished it holds its own results, so the job or upload it read may go;
-its record keeps the id it read. A job's saved evaluations (``jobs/ID/evaluations``) are the job's own files and
-go with it. The audit trail keeps a line for every deletion and every retention run.
+its record keeps the id it read. A job's saved evaluations are rows of the job store and go in the transaction
+of its record. The audit trail keeps a line for every deletion and every retention run.
 """
 
 from __future__ import annotations

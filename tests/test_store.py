@@ -1,21 +1,26 @@
 """The job store on both backends (SQLite and a real PostgreSQL server): job lifecycle, idempotency, restart
-semantics, leases and heads, results, uploads, keys, migrations; and atomic file writes."""
+semantics, leases and heads, results, saved evaluations, uploads, keys, migrations; and atomic file writes."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import sqlite3
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime, timezone
 
 import pytest
 import sqlalchemy as sa
 
 from drivers.config import ConfigError, load_config
 from service.auth import AuthError, authenticate, create_key, issue_key, list_keys, require_role, revoke_key
-from service.files import DataDir, atomic_path, safe_name
-from service.store import IdempotencyConflict, ResultRecord, Store, UploadRecord, schema, sqlite_url
+from service.evaluations import saved
+from service.files import DataDir, atomic_path, safe_name, write_json
+from service.store import (IdempotencyConflict, ResultRecord, Store, TooManyEvaluations, UploadRecord, schema,
+                           sqlite_url)
 from tests.postgres_support import postgres  # noqa: F401 (the session's server, a fixture)
 
 
@@ -231,6 +236,96 @@ def test_results_uploads_and_keys_round_trip(store):
     key, record = issue_key(store, "viewer", "dashboard")
     assert store.keys() == [record] and authenticate(store, key) == record
     assert store.revoke_key(record.id) and not store.revoke_key(record.id)
+
+
+def _evaluation(n: int) -> dict:
+    """A saved evaluation's record as the API keeps it (the store does not look inside)."""
+    return {"note": f"try {n}", "evaluation": [{"id": "step", "kind": "step_height"}], "tolerances": {},
+            "characteristics": [{"name": "step.height", "value": 30.0 + n}], "verdict": None,
+            "height_map": {"shape": [120, 160], "px_um": 0.69}}
+
+
+def test_evaluations_are_numbered_per_job_and_go_with_its_record(store):
+    a, b = (store.create_job("zsweep", {})[0] for _ in range(2))
+    for job in (a, b):
+        store.claim_next({"zsweep"})
+        store.finish(job.id, "succeeded")
+    numbers = [store.add_evaluation(job.id, _evaluation(n), "k1 (dashboard)", most=3).number
+               for n, job in enumerate((a, a, b, a))]
+    assert numbers == [1, 2, 1, 3]
+    assert [(e.number, e.record) for e in store.evaluations(a.id)] == [(1, _evaluation(0)), (2, _evaluation(1)),
+                                                                       (3, _evaluation(3))]
+    second = store.evaluation(a.id, 2)
+    assert (second.job_id, second.created_by, second.record) == (a.id, "k1 (dashboard)", _evaluation(1))
+    assert store.evaluation(a.id, 4) is None and store.evaluation(b.id, 2) is None
+    with pytest.raises(TooManyEvaluations, match=f"^job {a.id} already keeps 3 evaluations$"):
+        store.add_evaluation(a.id, _evaluation(4), "k1 (dashboard)", most=3)
+    assert store.add_evaluation("j_000000000000", _evaluation(0), "k1 (dashboard)", most=3) is None
+    assert [e.number for e in store.evaluations(a.id)] == [1, 2, 3]  # the refused ones left nothing
+    store.delete_job(a.id, "k1")
+    assert store.evaluations(a.id) == [] and [e.number for e in store.evaluations(b.id)] == [1]
+
+
+def test_saves_through_two_stores_at_once_take_different_numbers(open_store):
+    # Two instances on one database (PostgreSQL: each its own connection pool) saving evaluations of one job at
+    # the same moment: without the job's row locked both would read the same last number.
+    stores = [open_store(instance="a"), open_store(instance="b")]
+    job, _ = stores[0].create_job("zsweep", {})
+    start = threading.Barrier(2)
+
+    def save(n: int) -> int:
+        start.wait(timeout=30)
+        return stores[n % 2].add_evaluation(job.id, _evaluation(n), f"k{n % 2}", most=9999).number
+    with ThreadPoolExecutor(2) as pool:
+        assert sorted(pool.map(save, range(2))) == [1, 2]
+        # Then 20 more, ten through each, two at a time.
+        assert sorted(pool.map(save, range(2, 22))) == list(range(3, 23))
+    listed = stores[1].evaluations(job.id)
+    assert [e.number for e in listed] == list(range(1, 23)) and len({e.record["note"] for e in listed}) == 22
+
+
+def _files_of_schema_5(data_dir, job_id: str, numbers: list[int], label: str = "old") -> list[dict]:
+    """Evaluations as the releases before schema version 6 kept them: ``jobs/ID/evaluations/0001.json`` ... with
+    the record's id, job, who and when (ISO, UTC) in the file (service.evaluations.save of those releases)."""
+    records = []
+    for n in numbers:
+        records.append({"id": n, **_evaluation(n), "job": job_id, "created_by": f"k{n} ({label})",
+                        "created_at": datetime(2026, 11, n, 8, 30, 15, 123456, tzinfo=timezone.utc).isoformat()})
+        write_json(DataDir(data_dir).job(job_id) / "evaluations" / f"{n:04d}.json", records[-1])
+    return records
+
+
+def test_an_upgrade_moves_each_data_directorys_evaluation_files_into_the_store(open_store, tmp_path):
+    first = open_store()
+    job, _ = first.create_job("zsweep", {})
+    first.close()
+    engine = sa.create_engine(open_store.url.replace("postgresql://", "postgresql+psycopg://"))
+    with engine.begin() as conn:  # back to version 5 as it was: no evaluations table
+        conn.execute(sa.text("DROP TABLE evaluations"))
+        conn.execute(schema.schema_version.update().values(version=5))
+    old = _files_of_schema_5(tmp_path, job.id, [1, 2])
+    _files_of_schema_5(tmp_path, "j_0000000000ff", [1])  # a deleted job's directory, not yet swept
+    upgraded = open_store()
+    with engine.connect() as conn:
+        assert conn.execute(sa.select(schema.schema_version.c.version)).scalar_one() == schema.SCHEMA_VERSION
+    engine.dispose()
+    assert saved(upgraded, job.id) == [{**r, "created_at": datetime.fromisoformat(r["created_at"])} for r in old]
+    assert not (tmp_path / "jobs" / job.id / "evaluations").exists()
+    assert (tmp_path / "jobs" / "j_0000000000ff" / "evaluations" / "0001.json").is_file()
+
+    # Another instance's data directory on the same (already migrated) database moves its own files at its first
+    # start: its evaluation 1 of the job, taken by the first directory's, becomes the job's next number.
+    theirs = _files_of_schema_5(tmp_path / "b", job.id, [1], "b")
+    assert upgraded.add_evaluation(job.id, _evaluation(3), "k3 (new)", most=9999).number == 3
+    Store(tmp_path / "b", open_store.url, instance="b").close()
+    assert [(e["id"], e["created_by"]) for e in saved(upgraded, job.id)] == [
+        (1, "k1 (old)"), (2, "k2 (old)"), (3, "k3 (new)"), (4, "k1 (b)")]
+    # A start cut off between its commit and deleting the files finds them again: they are not moved twice.
+    _files_of_schema_5(tmp_path / "b", job.id, [1], "b")
+    Store(tmp_path / "b", open_store.url, instance="b").close()
+    assert saved(upgraded, job.id)[3:] == [{**theirs[0], "id": 4, "created_at": datetime.fromisoformat(
+        theirs[0]["created_at"])}]
+    assert not (tmp_path / "b" / "jobs" / job.id / "evaluations").exists()
 
 
 def test_the_schema_version_is_recorded_and_a_newer_database_is_refused(open_store):

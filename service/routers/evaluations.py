@@ -1,5 +1,6 @@
 """A finished job's height map evaluated again, with steps and tolerances of the caller's (the dashboard's saved
-step measurement, a program's steps tried on an older part): kept with the job, who made it and when."""
+step measurement, a program's steps tried on an older part): kept with the job in the job store, who made it and
+when, so every instance sharing the store lists it."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from service import evaluations, executor, storage
 from service.deps import Service, operator, service, viewer
 from service.errors import ApiError
 from service.routers.jobs import LOCAL_COPY_BAD, STORE_FAILED, job_or_404
-from service.store import KeyRecord
+from service.store import KeyRecord, TooManyEvaluations
 
 router = APIRouter(prefix="/jobs", tags=["evaluations"])
 
@@ -29,9 +30,10 @@ def _resource(record: dict) -> JobEvaluation:
 def create_evaluation(job_id: str, body: JobEvaluationCreate, response: Response,
                       key: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> JobEvaluation:
     """Runs `evaluation` on the job's `depth.x3p` (with `uncertainty.tiff` where the job has one) as a program
-    run would, judges `tolerances` (the verdict is null without any), and keeps it under the next number. 409 when
-    the job has not succeeded or measured no height map; 422 naming the step when a step cannot run on this map
-    (a region outside it); 503 when the Dask cluster that processes (`[processing] address`) cannot run it."""
+    run would, judges `tolerances` (the verdict is null without any), and keeps it in the job store under the
+    job's next number (the same on every instance that shares the store). 409 when the job has not succeeded,
+    measured no height map or keeps 9999 evaluations; 422 naming the step when a step cannot run on this map (a
+    region outside it); 503 when the Dask cluster that processes (`[processing] address`) cannot run it."""
     job = job_or_404(svc, job_id)
     if job.state != JobState.succeeded.value:
         raise ApiError(409, f"job {job_id} has {job.state}, not succeeded: there is no height map to evaluate",
@@ -56,13 +58,14 @@ def create_evaluation(job_id: str, body: JobEvaluationCreate, response: Response
             path, message = "steps", str(exc)
         raise ApiError(422, message, field="evaluation" + path.removeprefix("steps")) from None
     try:
-        record = evaluations.save(svc.data, job_id, {
-            "job": job_id, "note": body.note, "created_by": f"{key.id} ({key.label})",
-            "evaluation": outcome.steps, "tolerances": outcome.tolerances,
+        record = evaluations.save(svc.store, job_id, {
+            "note": body.note, "evaluation": outcome.steps, "tolerances": outcome.tolerances,
             "characteristics": outcome.characteristics, "verdict": outcome.verdict if body.tolerances else None,
-            "height_map": evaluations.summary(height_map)})
-    except ValueError as exc:
+            "height_map": evaluations.summary(height_map)}, f"{key.id} ({key.label})")
+    except TooManyEvaluations as exc:
         raise ApiError(409, str(exc), field="job_id") from None
+    if record is None:  # deleted while it was evaluated
+        raise ApiError(404, f"no job {job_id!r}", field="job_id")
     response.headers["Location"] = f"/api/v1/jobs/{job_id}/evaluations/{record['id']}"
     return _resource(record)
 
@@ -72,7 +75,7 @@ def create_evaluation(job_id: str, body: JobEvaluationCreate, response: Response
 def list_evaluations(job_id: str, _: KeyRecord = Depends(viewer), svc: Service = Depends(service)
                      ) -> JobEvaluationList:
     job_or_404(svc, job_id)
-    return JobEvaluationList(items=[_resource(r) for r in evaluations.saved(svc.data, job_id)])
+    return JobEvaluationList(items=[_resource(r) for r in evaluations.saved(svc.store, job_id)])
 
 
 @router.get("/{job_id}/evaluations/{number}", response_model=JobEvaluation, summary="One kept evaluation",
@@ -80,7 +83,7 @@ def list_evaluations(job_id: str, _: KeyRecord = Depends(viewer), svc: Service =
 def get_evaluation(job_id: str, number: Annotated[int, Path(ge=1, le=evaluations.MAX_EVALUATIONS)], _: KeyRecord = Depends(viewer),
                    svc: Service = Depends(service)) -> JobEvaluation:
     job_or_404(svc, job_id)
-    record = evaluations.saved_one(svc.data, job_id, number)
+    record = evaluations.saved_one(svc.store, job_id, number)
     if record is None:
         raise ApiError(404, f"job {job_id} has no evaluation {number}", field="number")
     return _resource(record)

@@ -1,5 +1,5 @@
-"""Persistent records of the service: jobs, their result files, uploads, API keys, idempotency keys and the
-versions of the measurement programs.
+"""Persistent records of the service: jobs, their result files and saved evaluations, uploads, API keys,
+idempotency keys and the versions of the measurement programs.
 
 By default one SQLite database in WAL mode under the data directory (``omm3d.sqlite``); ``[jobstore] url`` may
 name a PostgreSQL database instead, which several service instances share (:class:`Store`). The tables and their
@@ -79,6 +79,23 @@ class ResultRecord:
     size_bytes: int
     sha256: str
     description: str = ""
+
+
+@dataclass
+class EvaluationRecord:
+    """One saved evaluation of a job's height map (:mod:`service.evaluations` makes the API's record of it)."""
+
+    job_id: str
+    number: int
+    """1, 2 ... within the job, in the order they were made; never reused."""
+    record: dict
+    """Note, steps, tolerances, characteristics, verdict and what was evaluated."""
+    created_at: float
+    created_by: str
+
+
+class TooManyEvaluations(ValueError):
+    """The job keeps as many evaluations as it may (:meth:`Store.add_evaluation`'s ``most``)."""
 
 
 @dataclass
@@ -236,10 +253,16 @@ class Store:
                 if self.backend == "postgresql":
                     conn.execute(sa.select(sa.func.pg_advisory_xact_lock(MIGRATION_LOCK)))
                 schema.migrate(conn)
+                moved = schema.evaluations_from_files(conn, self.data_dir)
             except BaseException:
                 conn.exec_driver_sql("ROLLBACK")
                 raise
             conn.exec_driver_sql("COMMIT")
+        for path in moved:  # only now: until the commit, the files are the evaluations' one copy
+            path.unlink(missing_ok=True)
+        for folder in {path.parent for path in moved}:
+            if not any(folder.iterdir()):
+                folder.rmdir()
         # Rows as mappings made by the drivers themselves (C code), once SQLAlchemy no longer reads from them.
         if self._sqlite is not None:
             self._sqlite.raw.row_factory = sqlite3.Row
@@ -502,15 +525,41 @@ class Store:
     def results(self, job_id: str) -> list[ResultRecord]:
         return [ResultRecord(**r) for r in self._rows("results", job_id=job_id)]
 
+    # -- saved evaluations -----------------------------------------------------------------------------------
+    def add_evaluation(self, job_id: str, record: dict, created_by: str, *, most: int) -> EvaluationRecord | None:
+        """Keep ``record`` as the job's next evaluation, numbered after its last one, made now by ``created_by``.
+
+        The job's row is locked for the transaction, so saves through different instances take different numbers.
+        ``None`` if there is no such job (deleted meanwhile); :class:`TooManyEvaluations` once it keeps ``most``.
+        """
+        with self._transaction() as db:
+            if db.row("lock_job", job_id=job_id) is None:
+                return None
+            number = db.row("last_evaluation", job_id=job_id)["n"] + 1
+            if number > most:
+                raise TooManyEvaluations(f"job {job_id} already keeps {most} evaluations")
+            saved = EvaluationRecord(job_id, number, record, time.time(), created_by)
+            db.run("insert_evaluation", **_values({**asdict(saved), "record": json.dumps(record)}))
+            return saved
+
+    def evaluations(self, job_id: str) -> list[EvaluationRecord]:
+        """The job's saved evaluations, oldest first."""
+        return [_evaluation_of(r) for r in self._rows("evaluations", False, job_id=job_id)]
+
+    def evaluation(self, job_id: str, number: int) -> EvaluationRecord | None:
+        rows = self._rows("evaluations", True, job_id=job_id, number=number)
+        return _evaluation_of(rows[0]) if rows else None
+
     # -- uploads ---------------------------------------------------------------------------------------------
     def add_upload(self, upload: UploadRecord) -> None:
         self._run("insert_upload", **_values({**asdict(upload), "shape": json.dumps(upload.shape)}))
 
     # -- deletion and retention ------------------------------------------------------------------------------
     def delete_job(self, job_id: str, actor: str, detail: str = "", *, dry_run: bool = False) -> JobRecord | None:
-        """Delete a finished job's record, its result list and idempotency keys, and audit it, in one transaction;
-        ``None`` if there is no such job. The caller deletes its files after this returns (a crash in between
-        leaves files without a record, which :func:`service.retention.sweep_orphans` removes at the next start).
+        """Delete a finished job's record, its result list, saved evaluations and idempotency keys, and audit it, in
+        one transaction; ``None`` if there is no such job. The caller deletes its files after this returns (a crash
+        in between leaves files without a record, which :func:`service.retention.sweep_orphans` removes at the next
+        start).
 
         Raises :class:`StillActive` for a queued or running job, or one that a queued or running ``reprocess``
         reads the raw data of. ``dry_run``: the same checks, nothing deleted.
@@ -524,7 +573,9 @@ class Store:
             db.check_unused(job_id, "job")
             if dry_run:
                 return job
-            for name in ("delete_results", "delete_idempotency", "delete_job"):
+            # The evaluations after the job: on PostgreSQL the job's DELETE waits for a save that holds its row,
+            # and the next statement then sees that save's evaluation.
+            for name in ("delete_results", "delete_idempotency", "delete_job", "delete_evaluations"):
                 db.run(name, id_=job_id)
             db.audit(actor, "job.deleted", job_id, detail or f"{job.kind}, {job.state}")
             return job
@@ -678,6 +729,10 @@ def _job_of(row: Mapping) -> JobRecord:
     data["warnings"] = json.loads(data["warnings"])
     data["evaluation"] = json.loads(data["evaluation"]) if data["evaluation"] is not None else None
     return JobRecord(**data)
+
+
+def _evaluation_of(row: Mapping) -> EvaluationRecord:
+    return EvaluationRecord(**{**row, "record": json.loads(row["record"])})
 
 
 def _program_of(row: Mapping) -> ProgramRecord:

@@ -15,7 +15,8 @@ from typing import Callable
 import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 
-from service.store.schema import api_keys, audit, db_now, heads, idempotency, jobs, programs, results, uploads
+from service.store.schema import (api_keys, audit, db_now, evaluations, heads, idempotency, jobs, programs, results,
+                                  uploads)
 
 ACTIVE_STATES = ("queued", "running")
 RESTART_ERROR = "the service stopped while the job was running; raw data gathered so far is kept"
@@ -195,6 +196,22 @@ def _results(dialect: sa.Dialect) -> sa.Executable:
     return sa.select(results).where(results.c.job_id == _p("job_id")).order_by(results.c.name)
 
 
+def _lock_job(dialect: sa.Dialect) -> sa.Executable:
+    # FOR UPDATE on PostgreSQL: the saves of one job's evaluations take their numbers one after the other, across
+    # instances, and a deletion of the job waits for a save under way (SQLite: BEGIN IMMEDIATE serialises anyway).
+    return sa.select(jobs.c.id).where(jobs.c.id == _p("job_id")).with_for_update()
+
+
+def _last_evaluation(dialect: sa.Dialect) -> sa.Executable:
+    return sa.select(sa.func.coalesce(sa.func.max(evaluations.c.number), 0).label("n")).where(
+        evaluations.c.job_id == _p("job_id"))
+
+
+def _evaluations(dialect: sa.Dialect, one: bool) -> sa.Executable:
+    query = sa.select(evaluations).where(evaluations.c.job_id == _p("job_id"))
+    return query.where(evaluations.c.number == _p("number")) if one else query.order_by(evaluations.c.number)
+
+
 def _by_id(table: sa.Table) -> Callable[[sa.Dialect], sa.Executable]:
     return lambda dialect: sa.select(table).where(table.c.id == _p("id_"))
 
@@ -253,11 +270,13 @@ STATEMENTS: dict[str, Callable[..., sa.Executable]] = {
     "renew_heads": _renew(heads, heads.c.instance), "owned_jobs": _owned_jobs, "head": _head,
     "take_head": _take_head, "release_head": _release_head, "program": _program, "programs": _programs,
     "program_versions": _program_versions, "insert_program": _insert(programs), "add_result": _add_result,
-    "results": _results, "insert_upload": _insert(uploads), "upload": _by_id(uploads),
+    "results": _results, "lock_job": _lock_job, "last_evaluation": _last_evaluation,
+    "insert_evaluation": _insert(evaluations), "evaluations": _evaluations, "insert_upload": _insert(uploads), "upload": _by_id(uploads),
     "insert_key": _insert(api_keys), "key": _by_id(api_keys), "keys": _keys, "revoke_key": _revoke_key,
     "insert_audit": _insert_audit, "audit": _audit, "active_specs": _active_specs,
     "delete_job": _delete_where(jobs, "id"), "delete_results": _delete_where(results, "job_id"),
-    "delete_idempotency": _delete_where(idempotency, "job_id"), "delete_upload": _delete_where(uploads, "id"),
+    "delete_idempotency": _delete_where(idempotency, "job_id"),
+    "delete_evaluations": _delete_where(evaluations, "job_id"), "delete_upload": _delete_where(uploads, "id"),
     "old_jobs": _old_jobs, "old_uploads": _old_uploads,
 }
 """Each statement's builder by name; the builder's arguments after the dialect are the statement's shape."""

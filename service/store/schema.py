@@ -12,16 +12,20 @@ Alembic stamp, so their version would have to be sniffed from their columns eith
 
 from __future__ import annotations
 
+import json
 import time
+from datetime import datetime
+from pathlib import Path
 from typing import Callable
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 """1: the first releases (no ``schema_version``); 2: jobs got lanes, ETA, program and evaluation columns;
 3: jobs record their head, the instance running them and its lease, and a cancel request; heads are owned;
 4: jobs are indexed by when they finished (what other instances relay to their event streams);
-5: the audit trail; jobs record who submitted them, keys when they expire."""
+5: the audit trail; jobs record who submitted them, keys when they expire;
+6: a job's saved evaluations, until then files of the data directory (:func:`evaluations_from_files`)."""
 
 DEFAULT_HEAD = "default"
 """The head id of a configuration that names none (``[jobstore] head``); legacy hardware jobs get it."""
@@ -129,6 +133,18 @@ audit = sa.Table(
 )
 """Who changed what, when: appended by the store in the transaction of the change, never updated or deleted."""
 
+evaluations = sa.Table(
+    "evaluations", metadata,
+    sa.Column("job_id", sa.Text, primary_key=True),
+    sa.Column("number", sa.Integer, primary_key=True, autoincrement=False),
+    sa.Column("record", sa.Text, nullable=False),
+    sa.Column("created_at", sa.Float, nullable=False),
+    sa.Column("created_by", sa.Text, nullable=False),
+)
+"""A finished job's height map evaluated again (``POST /jobs/{id}/evaluations``): numbered 1, 2 ... per job in
+the order they were made, never changed; ``record`` the rest of the API's record (note, steps, tolerances,
+characteristics, verdict, height map) as JSON."""
+
 heads = sa.Table(
     "heads", metadata,
     sa.Column("head", sa.Text, primary_key=True),
@@ -207,6 +223,42 @@ def migrate(conn: sa.Connection) -> int:
     conn.execute(schema_version.delete())
     conn.execute(schema_version.insert().values(version=SCHEMA_VERSION, migrated_at=time.time()))
     return found
+
+
+EVALUATION_FILES = "jobs/*/evaluations/[0-9][0-9][0-9][0-9].json"
+"""Where the releases before version 6 kept a job's saved evaluations, under the data directory."""
+
+
+def evaluations_from_files(conn: sa.Connection, data_dir: Path) -> list[Path]:
+    """Move the evaluations that a release before version 6 kept as files of ``data_dir`` into ``evaluations``,
+    inside the caller's transaction; returns the files whose evaluations the table now holds, for the caller to
+    delete once it has committed.
+
+    Run at every start, not as a version's data step: with PostgreSQL each instance has its own data directory,
+    so each moves its own files at its first start after the upgrade, whichever instance migrated the database.
+    A file's number is kept unless another instance's file took it first (then the job's next one); a file whose
+    evaluation is already there (a start cut off between its commit and the deletion) is not moved twice; the
+    files of a job without a record (deleted, its directory not yet swept) stay for the sweep.
+    """
+    moved = []
+    for path in sorted(data_dir.glob(EVALUATION_FILES)):
+        job_id = path.parent.parent.name
+        # The job's row locked as a save locks it (Store.add_evaluation): an upgraded instance may be saving.
+        if conn.execute(sa.select(jobs.c.id).where(jobs.c.id == job_id).with_for_update()).first() is None:
+            continue
+        saved = json.loads(path.read_text(encoding="utf-8"))
+        row = {"job_id": job_id, "created_at": datetime.fromisoformat(saved["created_at"]).timestamp(),
+               "created_by": saved["created_by"], "record": json.dumps(
+                   {k: v for k, v in saved.items() if k not in ("id", "job", "created_at", "created_by")})}
+        of_job = evaluations.c.job_id == job_id
+        if conn.execute(sa.select(evaluations.c.number).where(
+                of_job, *(evaluations.c[name] == value for name, value in row.items() if name != "job_id"))
+                ).first() is None:
+            taken = set(conn.execute(sa.select(evaluations.c.number).where(of_job)).scalars())
+            conn.execute(evaluations.insert().values(
+                number=saved["id"] if saved["id"] not in taken else max(taken) + 1, **row))
+        moved.append(path)
+    return moved
 
 
 def _add_column(conn: sa.Connection, table: sa.Table, column: sa.Column) -> None:
