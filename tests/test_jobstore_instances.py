@@ -26,6 +26,9 @@ from tests.test_api_support import ServerProcess, wait_for, write_config
 SAMPLE = Path(__file__).resolve().parents[1] / "docs" / "samples" / "step-30um.tiff"
 SAMPLE_Z_UM = [-10 + 5 * i for i in range(11)]  # docs/samples/make_samples.py's heights
 LEASE_S = 1.0
+STEP = [{"id": "step", "kind": "step_height",  # the small head's 30 um step: base left, top right
+         "reference": {"shape": "rectangle", "unit": "px", "x": 5, "y": 10, "width": 60, "height": 100},
+         "measure": {"shape": "rectangle", "unit": "px", "x": 95, "y": 10, "width": 60, "height": 100}}]
 
 
 class RecordingBus(EventBus):
@@ -177,7 +180,8 @@ def test_one_instance_per_head_and_cancel_through_another(shared):
 def test_two_servers_on_one_database_serve_each_others_jobs(postgres, tmp_path):  # noqa: F811
     # Two real `omm3d serve` processes, as deployed: the head's and a processing-only one, each with its own data
     # directory; a key printed by one is valid on the other, and a sweep submitted to the farm runs on the head and
-    # is followed to its end through the farm's event stream.
+    # is followed to its end through the farm's event stream. Its height map evaluated again through the head (the
+    # instance with its results; the farm would need the object store) is listed through the farm.
     url = postgres.database()
     jobstore = f'[jobstore]\nurl = "{url}"\nhead = "h1"\nlease_s = {LEASE_S}\n'
     head_config = write_config(tmp_path / "head.toml", "step", 30.0)
@@ -196,6 +200,12 @@ def test_two_servers_on_one_database_serve_each_others_jobs(postgres, tmp_path):
             assert (tmp_path / "head-data" / "jobs" / job.id / "results" / "depth.tiff").exists()
             with Client(head.url, farm.key) as through_head:  # each start rotated its own key only
                 assert through_head.job(job.id).state == "succeeded"
+                saved = [through_head.evaluate_job(job.id, STEP, note=f"try {n}") for n in (1, 2)]
+            assert [e.id for e in saved] == [1, 2]
+            with Client(farm.url, head.key) as through_farm:
+                assert through_farm.evaluations(job.id) == saved
+                with farm.http(head.key) as http:
+                    assert http.get(f"/api/v1/jobs/{job.id}/evaluations/2").json() == saved[1].model_dump(mode="json")
         finally:
             farm.stop()
     finally:
