@@ -15,7 +15,8 @@ from datetime import datetime, timezone
 import pytest
 import sqlalchemy as sa
 
-from drivers.config import ConfigError, load_config
+from drivers.config import ConfigError, RetentionConfig, load_config
+from service import retention
 from service.auth import AuthError, authenticate, create_key, issue_key, list_keys, require_role, revoke_key
 from service.evaluations import saved
 from service.files import DataDir, atomic_path, safe_name, write_json
@@ -245,7 +246,7 @@ def _evaluation(n: int) -> dict:
             "height_map": {"shape": [120, 160], "px_um": 0.69}}
 
 
-def test_evaluations_are_numbered_per_job_and_go_with_its_record(store):
+def test_evaluations_are_numbered_per_job_and_go_with_its_record(store, tmp_path):
     a, b = (store.create_job("zsweep", {})[0] for _ in range(2))
     for job in (a, b):
         store.claim_next({"zsweep"})
@@ -262,8 +263,11 @@ def test_evaluations_are_numbered_per_job_and_go_with_its_record(store):
         store.add_evaluation(a.id, _evaluation(4), "k1 (dashboard)", most=3)
     assert store.add_evaluation("j_000000000000", _evaluation(0), "k1 (dashboard)", most=3) is None
     assert [e.number for e in store.evaluations(a.id)] == [1, 2, 3]  # the refused ones left nothing
-    store.delete_job(a.id, "k1")
+    store.delete_job(a.id, "k1")  # DELETE /jobs/{id}
     assert store.evaluations(a.id) == [] and [e.number for e in store.evaluations(b.id)] == [1]
+    report = retention.apply(store, DataDir(tmp_path), RetentionConfig(keep_days=1),
+                             now=time.time() + 2 * retention.DAY_S)
+    assert report.jobs == [b.id] and store.evaluations(b.id) == []
 
 
 def test_saves_through_two_stores_at_once_take_different_numbers(open_store):
