@@ -322,7 +322,8 @@ class BurstSpec(_LightFieldSpec):
     scale: int = Field(2, ge=2, le=4, description="Output pixels per input pixel.")
     method: Literal["bicubic", "classical", "network"] = Field(
         "classical", description="`bicubic` frame 0 alone (reference), `classical` registration + MAP fusion, "
-                                 "`network` seed 000's network (docs/superres.md).")
+                                 "`network` the classical registration and fusion at x2 refined by a trained CNN "
+                                 "(docs/superres.md).")
     max_shift_px: float | None = Field(None, gt=0, description="Largest inter-frame offset accepted, px; default a "
                                                                "quarter of the shorter side.")
     solve_scale: int | None = Field(

@@ -86,10 +86,8 @@ def quality_rows(scale: int, psf_sigma_px: float, have_net: bool) -> tuple[list[
             results["classical, 4 frames, solved at x2 + bicubic"] = map_super_resolve(
                 frames, est, scale, psf_sigma_px=psf_sigma_px, solve_scale=2)
         if have_net:
-            results["network, 4 frames" + (" (x2 + bicubic)" if scale > 2 else "")] = network_super_resolve(frames,
-                                                                                                        scale)
-            if scale > 2:
-                results["network, seed's bilinear front"] = network_super_resolve(frames, scale, front="bilinear")
+            results["network: MAP x2 + CNN" + (" + bicubic" if scale > 2 else "")] = network_super_resolve(
+                frames, scale, psf_sigma_px=psf_sigma_px)
         cells = []
         for method, out in results.items():
             p, s = metrics(gt, out, scale)
@@ -112,6 +110,21 @@ def timed(fn, repeat: int) -> tuple[float, float]:
     return statistics.median(wall), statistics.median(cpu)
 
 
+def torch_lbfgs(objective, x: torch.Tensor, n_iter: int, history: int = 5, jit: bool = True) -> None:
+    """The solver's minimisation as it was before issue 16's own L-BFGS: torch's, strong Wolfe, history 5."""
+    x.requires_grad_(True)
+    opt = torch.optim.LBFGS([x], lr=1.0, max_iter=n_iter, history_size=history, line_search_fn="strong_wolfe",
+                            tolerance_grad=1e-9, tolerance_change=1e-12)
+
+    def closure() -> torch.Tensor:
+        with torch.no_grad():
+            loss, x.grad = objective(x)
+        return loss
+
+    opt.step(closure)
+    x.requires_grad_(False)
+
+
 def speed_rows(have_net: bool, repeat: int) -> list[str]:
     hr = sources(heldout=True)[0][1]
     hr = cv2.resize(hr, (2048 + 64, 2048 + 64), interpolation=cv2.INTER_CUBIC)
@@ -123,21 +136,25 @@ def speed_rows(have_net: bool, repeat: int) -> list[str]:
                                functools.partial(classical._SeparableOperator, jit=False)):
             return super_resolve(frames, 4, method="classical")
 
+    def previous_lbfgs():
+        with mock.patch.object(classical, "_lbfgs", torch_lbfgs):
+            return super_resolve(frames, 4, method="classical")
+
     map_super_resolve(frames[:, :64, :64], np.zeros((4, 2)), 4)  # the compiled kernels: load (or build) the cache
     cases = [("bicubic (frame 0, cv2)", lambda: super_resolve(frames, 4, method="bicubic"), max(repeat, 5)),
              ("registration only", lambda: register(frames), repeat),
              ("classical (registration + MAP at x4, 20 L-BFGS iterations)",
               lambda: super_resolve(frames, 4, method="classical"), repeat),
+             ("classical, the same solve with torch's L-BFGS (the code before issue 16's own L-BFGS)", previous_lbfgs,
+              repeat),
              ("classical, the same solve in torch's operations (CUDA path; the CPU code before issue 16)",
               torch_operations, repeat),
              ("classical, MAP solved at x2 + bicubic (`solve_scale=2`, incl. registration)",
               lambda: map_super_resolve(frames, register(frames), 4, solve_scale=2), repeat)]
     if have_net:
-        network_super_resolve(frames[:, :64, :64], 4)  # load weights, warm up
-        cases += [("network at x2 + bicubic (default `front='cascade'`)", lambda: network_super_resolve(frames, 4),
-                   repeat),
-                  ("network through the seed's bilinear front at x4", lambda: network_super_resolve(
-                      frames, 4, front="bilinear"), 1)]
+        network_super_resolve(frames, 4)  # load the weights, warm up
+        cases += [("network: registration + MAP at x2 + CNN + bicubic", lambda: network_super_resolve(frames, 4),
+                   repeat)]
     rows, base = [], None
     for label, fn, n in cases:
         wall, cpu = timed(fn, n)
@@ -269,7 +286,7 @@ def main() -> None:
         "### Speed: 4 frames of 512x512 -> x4 (2048x2048)",
         "",
         "Goal (issue 7): <= 2 s wall for the classical solver and for the network on this CPU. Median of "
-        f"{args.repeat} runs (one for the bilinear front), {args.threads} torch/OpenCV threads; CPU s = process "
+        f"{args.repeat} runs, {args.threads} torch/OpenCV threads; CPU s = process "
         "time of all threads.",
         "",
         f"Load average (1 min) when it finished: {load:.1f} on {os.cpu_count()} cores (other jobs share the "

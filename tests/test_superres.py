@@ -159,6 +159,18 @@ def test_solver_lbfgs_reaches_the_minimum_of_an_ill_conditioned_quadratic(test_s
     assert float((results[0] - results[1]).abs().max()) < 1e-3
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_solver_on_cuda_matches_the_cpu(test_seed):
+    """The CUDA path (operator, prior and L-BFGS in torch's operations) solves the problem the compiled CPU path
+    solves."""
+    frames, _, shifts = aliased_burst(load_gray("brick")[:128, :128], 4, 1 + test_seed)
+    cpu = map_super_resolve(frames, shifts, 4, device="cpu")
+    gpu = map_super_resolve(frames, shifts, 4, device="cuda")
+    # float32 sums in other orders through 20 iterations: the compiled and torch forms on the CPU differ by up to
+    # 6e-3 of the range, RMS 3e-4 (docs/superres.md); held to 1e-2 max and 1e-3 RMS of [0, 1].
+    assert np.abs(cpu - gpu).max() < 1e-2 and float(np.sqrt(np.mean((cpu - gpu) ** 2))) < 1e-3
+
+
 def test_forward_model_rejects_bad_input():
     with pytest.raises(ValueError, match="multiple of scale"):
         degrade(np.zeros((33, 32)), [[0, 0]], 2)

@@ -6,8 +6,8 @@ method)`` fuses the burst into one image with ``scale`` times the sampling:
 - ``"bicubic"``: bicubic interpolation of frame 0 alone, the single-frame reference;
 - ``"classical"``: registration, shift-and-add, then the robust MAP solver with an explicit forward model and a
   bilateral-TV prior (Farsiu et al. 2004); needs no training;
-- ``"network"``: seed 000's network with its own registration branch, weights trained here on simulated bursts
-  (``bench/train_superres.py``).
+- ``"network"``: the classical registration and MAP fusion at x2, refined by a small CNN trained here on simulated
+  bursts of real photographs (``bench/train_superres.py``); above x2 resampled bicubically.
 
 With N frames the sampling gain is about sqrt(N) per axis, and only where the optics pass frequencies above the
 sensor's Nyquist; see docs/superres.md.
@@ -43,10 +43,10 @@ def super_resolve(frames, scale: int, method: str = "bicubic", *, psf_sigma_px: 
     method : {"bicubic", "classical", "network"}
         See the module docstring.
     psf_sigma_px : float
-        Gaussian optical PSF sigma in input pixels, the forward model of ``"classical"``.
+        Gaussian optical PSF sigma in input pixels, the forward model of ``"classical"`` and ``"network"``.
     max_shift_px : float, optional
-        Largest inter-frame offset accepted by the registration of ``"classical"`` (default: a quarter of the
-        shorter side).
+        Largest inter-frame offset accepted by the registration of ``"classical"`` and ``"network"`` (default: a
+        quarter of the shorter side).
     solve_scale : int, optional
         For ``"classical"``: the scale the MAP problem is solved at, resampled bicubically to ``scale``
         (:func:`map_super_resolve`; ``2`` is the fast x4 path, docs/superres.md). Default ``scale``.
@@ -76,4 +76,4 @@ def super_resolve(frames, scale: int, method: str = "bicubic", *, psf_sigma_px: 
     if method == "classical":
         return map_super_resolve(stack, register(stack, max_shift_px=max_shift_px), scale, psf_sigma_px=psf_sigma_px,
                                  solve_scale=solve_scale)
-    return network_super_resolve(stack, scale)
+    return network_super_resolve(stack, scale, psf_sigma_px=psf_sigma_px, max_shift_px=max_shift_px)
