@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCHMARKS: dict[str, list[list[str]]] = {
     "sim": [["--repeats", "15", "--threads", "2"]],
     "focus": [["--write"]],
+    "allocator": [["--write"]],
     "realtex": [["--write"]],
     "realoptics": [["--write"]],
     "lightfield": [["--repeats", "3", "--threads", "2"]],

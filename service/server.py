@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import socket
@@ -20,6 +21,30 @@ from service.files import lock_data_dir
 from service.store import Store
 
 STARTUP_KEY_LABEL = "startup"
+MMAP_THRESHOLD_BYTES = 64 << 20
+"""Blocks below this come from glibc's heap, not from a fresh mapping each (a 768 x 576 float32 frame is 1.7 MiB)."""
+TRIM_THRESHOLD_BYTES = 256 << 20
+"""Free heap memory up to this stays with the process for the next sweep instead of going back to the kernel."""
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
+
+
+def keep_freed_memory() -> bool:
+    """Let this process reuse the frame-sized temporaries of processing instead of faulting in fresh pages for each.
+
+    glibc maps large blocks anew and trims the heap's top when they are freed, so every sweep's temporaries (tens
+    of frames) cost page faults again; in this sandbox that was about a fifth of the processing's CPU time
+    (bench/bench_allocator.py, docs/benchmarks.md). A process-wide choice, so it is made here, where the service
+    starts, not in the processing library. Where the environment sets glibc's own ``MALLOC_MMAP_THRESHOLD_`` or
+    ``MALLOC_TRIM_THRESHOLD_``, that is left as it is. Returns whether the thresholds were set (not on a C library
+    without glibc's ``mallopt``)."""
+    if os.environ.keys() & {"MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"}:
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt  # the C library this process runs on
+    except (OSError, AttributeError):
+        return False
+    return mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1 and mallopt(_M_TRIM_THRESHOLD,
+                                                                             TRIM_THRESHOLD_BYTES) == 1
 
 
 def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, data_dir: str = "data", *,
@@ -46,6 +71,7 @@ def serve(config_path: str | None, host: str = "127.0.0.1", port: int = 8000, da
     """
     # The data directory holds measurements and key hashes: readable by the service's user only.
     os.umask(0o077)
+    keep_freed_memory()
     lock_data_dir(data_dir)  # held until the process exits
     os.chmod(data_dir, 0o700)
     make_reserve(data_dir)  # service.diskspace: room to record a job's failure on a full disk
