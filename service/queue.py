@@ -173,6 +173,10 @@ class JobQueue:
         self.interrupted_at_start = self.store.interrupt_running()
         for job_id in self.interrupted_at_start:
             log.warning("job %s was running when its service instance stopped: now interrupted", job_id)
+        if self.interrupted_at_start and self.data.storage.url is not None:
+            # What they acquired went unpublished with the crash; uploading it must not hold up the start.
+            threading.Thread(target=self._publish_interrupted, args=(list(self.interrupted_at_start),),
+                             name="omm3d-publish-interrupted", daemon=True).start()
         for lane in self.lanes:
             # One hardware worker (one instrument); the offline lane as many as [processing] concurrency says, each
             # claiming its own jobs one at a time.
@@ -255,6 +259,14 @@ class JobQueue:
                 self._beat()
             except Exception:  # the database may be away for a moment: try again at the next beat
                 log.error("heartbeat: %s", traceback.format_exc())
+
+    def _publish_interrupted(self, job_ids: list[str]) -> None:
+        """Publish the jobs interrupted at start-up to the object store, as their end would have: those this data
+        directory holds (another instance's expired job has its files elsewhere and is skipped)."""
+        for job_id in job_ids:
+            failed = storage.publish_job(self.data, job_id)
+            if failed is None and self.data.job(job_id).is_dir():
+                log.info("job %s: what it acquired before the interruption is in the object store", job_id)
 
     def _beat(self) -> None:
         # The contexts are taken before the renewal: each was claimed (committed) before it, so one missing from

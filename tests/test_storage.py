@@ -33,7 +33,7 @@ from pydantic import ValidationError
 from drivers.config import ConfigError, InstrumentConfig, RetentionConfig, StorageConfig, load_config
 from service import storage
 from tests.s3_support import CREDENTIALS, s3, storage_head  # noqa: F401  (s3: the fixture)
-from tests.test_api_support import REPO, free_port, wait_for
+from tests.test_api_support import REPO, ServerProcess, free_port, wait_for, write_config
 
 SWEEP = {"kind": "zsweep", "z_um": {"start": -10, "stop": 40, "step": 5}, "outputs": ["sff"]}
 
@@ -61,8 +61,8 @@ def sweep(head):
     return job
 
 
-def _job_objects(s3, bucket, job_id) -> dict[str, bytes]:  # noqa: F811
-    prefix = f"plant/cell-1/jobs/{job_id}/"
+def _job_objects(s3, bucket, job_id, root: str = "plant/cell-1") -> dict[str, bytes]:  # noqa: F811
+    prefix = f"{root}/jobs/{job_id}/"
     return {key[len(prefix):]: data for key, data in s3.objects(bucket, prefix).items()}
 
 
@@ -118,6 +118,35 @@ def test_a_job_is_evaluated_again_from_the_bucket_once_the_local_copy_is_gone(he
     again = client.evaluate_job(sweep.id, steps)  # depth.x3p and uncertainty.tiff fetched and checked first
     assert [(c.name, c.value) for c in again.characteristics] == [(c.name, c.value) for c in here.characteristics]
     assert again.height_map == here.height_map and again.id == here.id + 1
+
+
+def test_a_job_cut_off_by_a_crash_is_published_when_its_instance_starts_again(tmp_path, s3, bucket):  # noqa: F811
+    config = write_config(tmp_path / "head.toml")
+    config.write_text(config.read_text() + f'[storage]\nurl = "s3://{bucket}/crash"\nendpoint_url = '
+                                           f'"{s3.endpoint_url}"\n')
+    first = ServerProcess(tmp_path / "data", config).start()
+    try:
+        with first.http() as http:
+            job_id = http.post("/api/v1/jobs", json={"kind": "zsweep", "z_um": {"start": -12, "stop": 400,
+                                                                                "step": 2}}).json()["id"]
+            wait_for(lambda: http.get(f"/api/v1/jobs/{job_id}").json()["progress"]["done"] >= 6, 60,
+                     "the sweep to acquire")
+    finally:
+        first.kill()
+    assert not s3.objects(bucket, f"crash/jobs/{job_id}/")  # the crash left it unpublished
+    second = ServerProcess(tmp_path / "data", config).start()
+    try:
+        manifest_key = f"crash/jobs/{job_id}/manifest.json"
+        wait_for(lambda: manifest_key in s3.objects(bucket, f"crash/jobs/{job_id}/"), 60, "the job's manifest")
+        objects = _job_objects(s3, bucket, job_id, "crash")
+        files = json.loads(objects.pop("manifest.json"))["files"]
+        local = tmp_path / "data" / "jobs" / job_id
+        assert set(files) == set(objects) == {q.relative_to(local).as_posix() for q in local.rglob("*") if q.is_file()}
+        assert sum(name.startswith("raw/frame_") for name in files) >= 6
+        with second.http() as http:
+            assert http.get(f"/api/v1/jobs/{job_id}").json()["state"] == "interrupted"
+    finally:
+        second.stop()
 
 
 def test_an_object_corrupted_in_the_bucket_is_refused(head, sweep, s3, bucket):  # noqa: F811
