@@ -80,8 +80,8 @@ def list_evaluations(job_id: str, _: KeyRecord = Depends(viewer), svc: Service =
 
 @router.get("/{job_id}/evaluations/{number}", response_model=JobEvaluation, summary="One kept evaluation",
             responses=error_responses(401, 404, 422))
-def get_evaluation(job_id: str, number: Annotated[int, Path(ge=1, le=evaluations.MAX_EVALUATIONS)], _: KeyRecord = Depends(viewer),
-                   svc: Service = Depends(service)) -> JobEvaluation:
+def get_evaluation(job_id: str, number: Annotated[int, Path(ge=1, le=evaluations.MAX_EVALUATIONS)],
+                   _: KeyRecord = Depends(viewer), svc: Service = Depends(service)) -> JobEvaluation:
     job_or_404(svc, job_id)
     record = evaluations.saved_one(svc.store, job_id, number)
     if record is None:
