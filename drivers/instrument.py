@@ -4,10 +4,11 @@ Only one client drives the hardware at a time: a job (or a CLI command) takes :m
 holds the hardware lock for its duration. Status and emergency stop never take the lock, so an operator can always
 see the head and stop it, even while a job holds it.
 
-A stage or light controller whose link was lost (cable, power cycle, a restarted emulator) is reconnected between
-uses, never within one: when a session starts (a job or a direct command: an attempt at once), when the status is
-read (with the link's bounded back-off) and by :meth:`Instrument.reconnect` (the operator's action). A session that
-was running when the link went fails with the device's ``ConnectionLost``; the next one finds the controller again.
+A camera, stage or light controller whose link was lost (cable, power cycle, a restarted emulator, a GenICam device
+gone from its producer) is reconnected between uses, never within one: when a session starts (a job or a direct
+command: an attempt at once), when the status is read (with the bounded back-off of :class:`drivers.link.Outage`)
+and by :meth:`Instrument.reconnect` (the operator's action). A session that was running when the link went fails
+with the device's ``ConnectionLost``; the next one finds the device again.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from drivers.camera.base import Camera
 from drivers.config import InstrumentConfig
 from drivers.errors import ConnectionLost, DeviceError
 from drivers.light.base import Light
-from drivers.serial_link import CONNECTED, LinkState
+from drivers.link import LinkState
 from drivers.stage.base import Stage
 
 
@@ -239,9 +240,9 @@ class Instrument:
 
     # -- lost links ------------------------------------------------------------------------------------------
     def _revive(self, *, wait_for_backoff: bool) -> dict[str, ConnectionLost]:
-        """Reconnect the stage and light where their link is lost; the failures, by device."""
+        """Reconnect the devices whose link is lost; the failures, by device."""
         failed: dict[str, ConnectionLost] = {}
-        for name, device in (("stage", self.stage), ("light", self.light)):
+        for name, device in (("stage", self.stage), ("light", self.light), ("camera", self.camera)):
             if device.connection().lost_since is not None:
                 try:
                     device.reconnect(wait_for_backoff=wait_for_backoff)
@@ -267,7 +268,7 @@ class Instrument:
         if self._owner is None:
             self._revive(wait_for_backoff=True)
 
-        def probe(name: str, read: Callable[[], dict], link: Callable[[], LinkState] = lambda: CONNECTED) -> dict | None:
+        def probe(name: str, read: Callable[[], dict], link: Callable[[], LinkState]) -> dict | None:
             try:
                 value = read()
             except DeviceError as exc:
@@ -283,7 +284,7 @@ class Instrument:
                       self.light.connection)
         camera = probe("camera", lambda: {"info": asdict(self.camera.info()),
                                           "settings": asdict(self.camera.settings()),
-                                          "acquiring": self.camera.is_acquiring()})
+                                          "acquiring": self.camera.is_acquiring()}, self.camera.connection)
         return InstrumentStatus(
             name=self.config.name,
             owner=self._owner,

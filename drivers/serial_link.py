@@ -9,16 +9,14 @@ of a command by itself: a controller that vanished may have been power-cycled an
 points), and a job that silently carried on would hide that. Its owner (:class:`drivers.instrument.Instrument`)
 reconnects between uses: when a job or command starts, when the status is read (with a bounded back-off, so a
 dead controller is not hammered), or when the operator asks. A reconnection repeats the driver's handshake (the
-``handshake`` given to the link), which re-reads what the driver learned at ``open()``. An outage is logged once
-when it starts and once when it ends, not once per attempt.
+``handshake`` given to the link), which re-reads what the driver learned at ``open()``. The outage, its back-off
+and its two log lines (when it starts, when it ends) are :class:`drivers.link.Outage`'s, the camera's rule too.
 """
 
 from __future__ import annotations
 
-import logging
 import threading
 import time
-from dataclasses import dataclass
 from typing import Callable
 
 import serial
@@ -28,47 +26,13 @@ try:
 except ImportError:  # not POSIX
     _TermiosError = OSError
 
-from drivers.errors import ConnectionLost, DeviceError, DeviceTimeout, NotConnected
-
-log = logging.getLogger("omm3d.devices")
+from drivers.errors import ConnectionLost, DeviceTimeout, NotConnected
+from drivers.link import CONNECTED, LinkState, Outage
 
 # What a vanished port raises: pyserial's own error, the OS's, or (flushing a hung-up tty) termios'.
 _PORT_ERRORS = (serial.SerialException, OSError, _TermiosError)
 # How long one blocking read may wait before the deadline is checked again; short so a deadline is kept closely.
 _POLL_S = 0.02
-RECONNECT_FIRST_S = 0.25
-"""Wait after the first failed reconnection attempt; it doubles with each further failure ..."""
-RECONNECT_MAX_S = 5.0
-"""... up to this: a controller that is back is found within 5 s by a status poll, and a dead one costs one
-connection attempt per 5 s."""
-
-
-@dataclass(frozen=True)
-class LinkState:
-    """Whether a device's link is up and, while it is lost, since when and when it is tried again.
-
-    Attributes
-    ----------
-    connected
-        True while the port is open (or for a device without a link, such as the simulated ones).
-    lost_since
-        When the link was lost (``time.time()``); ``None`` while connected.
-    attempts
-        Failed reconnection attempts since then.
-    retry_in_s
-        Seconds until a status read tries again (an operator's or a job's attempt does not wait).
-    error
-        Why it was lost, or why the last attempt failed.
-    """
-
-    connected: bool
-    lost_since: float | None = None
-    attempts: int = 0
-    retry_in_s: float = 0.0
-    error: str = ""
-
-
-CONNECTED = LinkState(connected=True)
 
 
 class SerialLink:
@@ -107,11 +71,7 @@ class SerialLink:
         self._port: serial.SerialBase | None = None
         self._rx = bytearray()
         self._opened = False  # open() succeeded and close() was not called since: a closed port is then a loss
-        self._lost_at: float | None = None  # time.monotonic() of the loss; None while connected
-        self._lost_wall = 0.0
-        self._attempts = 0
-        self._next_attempt = 0.0
-        self._error = ""
+        self._outage = Outage(device)
 
     @property
     def is_open(self) -> bool:
@@ -124,7 +84,7 @@ class SerialLink:
                 return
             self._connect()
             self._opened = True
-            self._lost_at = None
+            self._outage.clear()
 
     def _connect(self) -> None:
         try:
@@ -147,7 +107,7 @@ class SerialLink:
         """Close the port (and forget an outage: a closed link is not lost). Idempotent; never raises."""
         with self.lock:
             self._opened = False
-            self._lost_at = None
+            self._outage.clear()
             self._close_port()
 
     def _close_port(self) -> None:
@@ -160,66 +120,41 @@ class SerialLink:
                 pass
 
     def state(self) -> LinkState:
-        """Connected, or lost since when, how often tried and when next (see :class:`LinkState`)."""
+        """Connected, or lost since when, how often tried and when next (see :class:`~drivers.link.LinkState`)."""
         with self.lock:
-            if self._lost_at is None:
+            if not self._outage.active:
                 return LinkState(connected=self._port is not None, error="" if self._opened else "not open")
-            return LinkState(connected=False, lost_since=self._lost_wall, attempts=self._attempts,
-                             retry_in_s=max(0.0, self._next_attempt - time.monotonic()), error=self._error)
+            return self._outage.state()
 
     def reconnect(self, *, wait_for_backoff: bool = False) -> None:
         """Open the lost port again and repeat the handshake; nothing to do while connected.
 
         With ``wait_for_backoff`` (a status read) an attempt is made only once the back-off since the last failed
-        one has passed (:data:`RECONNECT_FIRST_S`, doubling up to :data:`RECONNECT_MAX_S`), and ``ConnectionLost``
-        says when the next one is due; without it (a job, a command, the operator) the attempt is made now.
-        Raises ``ConnectionLost`` naming why the attempt failed, and :class:`~drivers.errors.NotConnected` for a
-        link that was never opened or was closed (``open()`` it).
+        one has passed (:meth:`drivers.link.Outage.attempt`); without it (a job, a command, the operator) the
+        attempt is made now. Raises ``ConnectionLost`` naming why the attempt failed, and
+        :class:`~drivers.errors.NotConnected` for a link that was never opened or was closed (``open()`` it).
         """
         with self.lock:
             if self._port is not None:
                 return
-            if self._lost_at is None:
+            if not self._outage.active:
                 raise NotConnected(f"{self.url} is not open", device=self.device, command="reconnect")
-            now = time.monotonic()
-            if wait_for_backoff and now < self._next_attempt:
-                raise ConnectionLost(f"{self._lost_message(now)}; next reconnection attempt in "
-                                     f"{self._next_attempt - now:.1f} s", device=self.device, command="reconnect")
-            try:
-                self._connect()
-            except (DeviceError, ValueError) as exc:
-                self._attempts += 1
-                self._error = str(exc).removeprefix(f"{self.device}: ")
-                delay_s = min(RECONNECT_MAX_S, RECONNECT_FIRST_S * 2.0 ** (self._attempts - 1))
-                self._next_attempt = time.monotonic() + delay_s
-                log.debug("%s: reconnection attempt %d failed: %s", self.device, self._attempts, exc)
-                raise ConnectionLost(f"{self._lost_message(now)}; reconnection attempt {self._attempts} failed: "
-                                     f"{self._error}", device=self.device, command="reconnect") from None
-            log.warning("%s: reconnected to %s after %.1f s (%d failed attempts)", self.device, self.url,
-                        time.monotonic() - self._lost_at, self._attempts)
-            self._lost_at = None
-            self._attempts = 0
-
-    def _lost_message(self, now: float) -> str:
-        return f"link to {self.url} lost {now - self._lost_at:.1f} s ago"
+            self._outage.attempt(self._connect, wait_for_backoff=wait_for_backoff)
 
     def _require(self, command: str) -> serial.SerialBase:
         if self._port is not None:
             return self._port
-        if self._lost_at is not None:
-            raise NotConnected(f"{self._lost_message(time.monotonic())} and not reconnected yet ({self._error})",
+        if self._outage.active:
+            raise NotConnected(f"{self._outage.message()} and not reconnected yet ({self._outage.error})",
                                device=self.device, command=command)
         raise NotConnected(f"{self.url} is not open (call open())", device=self.device, command=command)
 
     def _lost(self, exc: Exception, command: str) -> ConnectionLost:
         self._close_port()
-        # A failure inside open()'s or reconnect()'s handshake is that call's failure, not a new outage.
-        if self._opened and self._lost_at is None:
-            self._lost_at, self._lost_wall = time.monotonic(), time.time()
-            self._attempts, self._next_attempt = 0, 0.0
-            log.warning("%s: link to %s lost (%s, command %r); reconnecting when it is next used", self.device,
-                        self.url, exc, command)
-        self._error = f"{exc}"
+        # A failure inside open()'s handshake is that call's failure, not an outage (inside reconnect()'s, the
+        # outage goes on).
+        if self._opened:
+            self._outage.begin(self.url, exc, command)
         return ConnectionLost(f"link to {self.url} lost: {exc}", device=self.device, command=command)
 
     def send(self, payload: bytes, *, command: str) -> None:
@@ -267,12 +202,13 @@ class SerialLink:
 
 class Reconnectable:
     """What :class:`drivers.instrument.Instrument` asks of a device about its link: a driver that talks through a
-    :class:`SerialLink` keeps it in ``_link``; an in-process device has none and is always connected."""
+    :class:`SerialLink` keeps it in ``_link``; an in-process device has none and is always connected; a device with
+    another kind of link (the GenICam camera) overrides both methods."""
 
     _link: SerialLink | None = None
 
     def connection(self) -> LinkState:
-        """Whether the link to the controller is up, or since when it is lost (:class:`LinkState`)."""
+        """Whether the link to the device is up, or since when it is lost (:class:`~drivers.link.LinkState`)."""
         return CONNECTED if self._link is None else self._link.state()
 
     def reconnect(self, *, wait_for_backoff: bool = False) -> None:

@@ -28,6 +28,7 @@ from drivers.camera.genicam import (
     harvester_for,
 )
 from drivers.errors import ConnectionLost, DeviceError, DeviceTimeout, FeatureNotSupported, NotConnected, ProtocolError
+from drivers.link import LinkState
 
 CTI = bundled_cti()
 FAST_HZ = 200.0
@@ -310,16 +311,37 @@ def test_lost_device_raises_connection_lost_and_open_reconnects(camera):
     # when the producer goes away). A real cable pull instead surfaces as failing node reads / GenTL errors.
     for ia in harvester_for(CTI).image_acquirers:
         ia.destroy()
-    with pytest.raises(ConnectionLost, match=r"serial '0'.*is gone; call open\(\) to reconnect") as err:
+    with pytest.raises(ConnectionLost, match=r"serial '0'.*is gone; reconnect\(\) or open\(\) connects it again") as err:
         camera.grab(1)
     assert err.value.command == "grab"
     with pytest.raises(ConnectionLost):
         camera.settings()
     assert not camera.is_acquiring()
-    camera.open()
+    lost = camera.connection()
+    assert not lost.connected and lost.lost_since <= time.time() and lost.attempts == 0
+    camera.reconnect(wait_for_backoff=True)  # the first attempt is due at once
+    assert camera.connection() == LinkState(connected=True)
     assert camera.settings().roi == Roi(0, 0, 256, 128)  # settings in force before the loss come back
     camera.set_feature("AcquisitionFrameRate", FAST_HZ)
     assert camera.grab(2)[1].image.shape == (128, 256)
+
+
+def test_reconnect_needs_an_opened_camera_and_does_nothing_while_connected(camera):
+    never = GenicamCamera(CTI, device="1")
+    assert never.connection() == LinkState(connected=False, error="not open")
+    with pytest.raises(NotConnected, match=r"^camera: camera is not open; call open\(\) \(command 'reconnect'\)$"):
+        never.reconnect()
+    frame_id = camera.grab(1)[0].frame_id
+    camera.reconnect()
+    assert camera.grab(1)[0].frame_id > frame_id  # the same acquisition: nothing was reopened
+
+
+def test_a_failed_first_open_is_not_an_outage(tmp_path):
+    with GenicamCamera(CTI, device="0"):
+        second = GenicamCamera(CTI, device="0")
+        with pytest.raises(DeviceError, match="in use"):
+            second.open()
+        assert second.connection() == LinkState(connected=False, error="not open")
 
 
 def test_producer_reset_underneath_is_a_lost_device_and_recoverable(camera):

@@ -1,9 +1,11 @@
-"""A lost stage or LED controller comes back (issue 18 row 5): the emulators on real TCP sockets, killed and started
-again on the same port, as a controller behind an Ethernet-serial converter is power-cycled.
+"""A lost stage, LED controller or camera comes back (issue 18 row 5): the emulators on real TCP sockets, killed and
+started again on the same port, as a controller behind an Ethernet-serial converter is power-cycled; the GenICam
+camera through the real viky.cti producer, its image acquirers destroyed underneath it and the device held by
+another client while the instrument tries to get it back.
 
-The sweep that was running when the stage went fails loudly (raw data kept, light off); afterwards status shows the
-device lost, commands fail naming it, and once the controller is back the next job succeeds without a restart of
-the service. The driver's reconnection back-off is bounded, and an outage is logged once, not once per attempt.
+The sweep that was running when a device went fails loudly (raw data kept, light off); afterwards status shows the
+device lost, commands fail naming it, and once the device is back the next job succeeds without a restart of
+the service. The reconnection back-off is bounded, and an outage is logged once, not once per attempt.
 """
 
 from __future__ import annotations
@@ -19,11 +21,17 @@ from types import SimpleNamespace
 
 import pytest
 
+from api_schemas import Job
+from api_schemas.jobs import ZSweepSpec
+from drivers.camera.base import Roi
+from drivers.camera.genicam import GenicamCamera, bundled_cti, harvester_for
+from drivers.config import load_config
 from drivers.emulation import EmulatorServer, make_emulator
 from drivers.errors import ConnectionLost, NotConnected
-from drivers.serial_link import RECONNECT_FIRST_S, RECONNECT_MAX_S
+from drivers.instrument import Instrument
+from drivers.link import RECONNECT_FIRST_S, RECONNECT_MAX_S
 from drivers.stage.gcs import GcsStage
-from api_schemas import Job
+from service.acquire import RawWriter, acquire_zsweep
 from service.client import Client
 from tests.test_api_support import REPO, ServerProcess, free_port, wait_for, write_config
 
@@ -185,3 +193,107 @@ def test_reconnection_backs_off_and_restores_the_velocity(caplog):
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 2 and "lost" in warnings[0], warnings
     assert re.fullmatch(r"stage: reconnected to socket://\S+ after [\d.]+ s \(\d failed attempts\)", warnings[1])
+
+
+# -- the GenICam camera --------------------------------------------------------------------------------------------
+CTI = bundled_cti()
+VIKY_DEVICE = "VikyTL_DEV_blue"
+VIKY_NAME = r"device #2 \(serial '2', id 'VikyTL_DEV_blue'\)"
+
+
+@pytest.fixture
+def viky_head(tmp_path):
+    """An instrument with the genicam backend on viky.cti (simulated stage and light), open."""
+    config = tmp_path / "viky.toml"
+    config.write_text(f'[camera]\nbackend = "genicam"\ncti = "{CTI}"\ndevice = "{VIKY_DEVICE}"\n', encoding="utf-8")
+    head = Instrument.from_config(load_config(str(config)))
+    head.open()
+    try:
+        yield head
+    finally:
+        head.close()
+    assert harvester_for(CTI) is None, "closing the instrument releases the producer"
+
+
+def _destroy_acquirers() -> None:
+    # The device as the camera sees it when it goes away: harvesters destroys its image acquirers underneath it.
+    for ia in harvester_for(CTI).image_acquirers:
+        ia.destroy()
+
+
+def _sweep(head: Instrument, raw_dir, job_id: str, on_slice=lambda record, image: None):
+    spec = ZSweepSpec(z_um={"start": 0, "stop": 50, "step": 5}, light={"A": 70})
+    return acquire_zsweep(head, job_id, spec, RawWriter(raw_dir, {}), on_slice, lambda: False, lambda text: None)
+
+
+def test_a_camera_lost_mid_sweep_fails_it_and_the_next_session_finds_it_with_its_settings(viky_head, tmp_path,
+                                                                                           caplog):
+    head = viky_head
+    caplog.set_level(logging.DEBUG, logger="omm3d.devices")
+    head.camera.configure(roi=Roi(0, 0, 320, 240))
+
+    def lose_after_three(record, image):
+        if record.index == 2:
+            _destroy_acquirers()
+
+    with pytest.raises(ConnectionLost, match=rf"^camera: {VIKY_NAME} is gone; reconnect\(\) or open\(\) "
+                                           r"connects it again \(command 'grab'\)$") as err:
+        _sweep(head, tmp_path / "lost", "j_lost", lose_after_three)
+    assert err.value.command == "grab"
+    record = json.loads((tmp_path / "lost" / "acquisition.json").read_text())
+    assert not record["complete"] and record["stopped_because"] == str(err.value)
+    assert [s["index"] for s in record["slices"]] == [0, 1, 2]
+    assert all((tmp_path / "lost" / s["file"]).exists() for s in record["slices"])
+    assert not any(st.on for st in head.light.state().values())  # it was at 70 % until the session ended
+    assert not head.stage.is_moving()
+
+    # Another client takes the device before the instrument gets it back: every attempt fails, "in use".
+    rival = GenicamCamera(CTI, device=VIKY_DEVICE)
+    rival.open()
+    try:
+        lost = head.status().health["camera"]
+        assert (lost.ok, lost.connected, lost.reconnect_attempts) == (False, False, 1)
+        assert time.time() - 60 < lost.lost_since <= time.time()
+        assert 0 < lost.retry_in_s <= RECONNECT_FIRST_S
+        assert re.fullmatch(rf"camera: link to {VIKY_NAME} lost [\d.]+ s ago and not reconnected yet \(device "
+                            rf"{VIKY_NAME[len('device '):]} is in use .*\) \(command 'info'\)", lost.message), \
+            lost.message
+        # Status polled as fast as it goes for 1.2 s: attempts at 0, 0.25 and 0.75 s, the next not before 1.75 s.
+        deadline = time.monotonic() + 1.2
+        while time.monotonic() < deadline:
+            polled = head.status().health["camera"]
+        assert 2 <= polled.reconnect_attempts <= 3 and not polled.connected  # 2: a starved loop on a loaded machine
+        assert 0 < polled.retry_in_s <= RECONNECT_FIRST_S * 2 ** (polled.reconnect_attempts - 1)
+        still = head.reconnect("operator")  # the operator's attempt does not wait for the back-off
+        assert list(still) == ["camera"] and f"attempt {polled.reconnect_attempts + 1} failed" in str(still["camera"])
+    finally:
+        rival.close()
+
+    slices = _sweep(head, tmp_path / "again", "j_again")  # its session reconnects the camera first
+    assert len(slices) == 11
+    assert slices[0].frame["height"] == 240 and slices[0].frame["width"] == 320  # the ROI in force before
+    health = head.status().health["camera"]
+    assert (health.ok, health.connected, health.lost_since, health.reconnect_attempts) == (True, True, None, 0)
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 2, warnings  # one when the outage began, one when it ended, whatever the attempts
+    assert re.fullmatch(rf"camera: link to {VIKY_NAME} lost \(.*, command 'grab'\); reconnecting when it is next "
+                        r"used", warnings[0]), warnings[0]
+    assert re.fullmatch(rf"camera: reconnected to {VIKY_NAME} after [\d.]+ s \(\d failed attempts\)", warnings[1])
+
+
+def test_a_camera_lost_while_idle_is_found_again_by_the_next_status_read(viky_head):
+    head = viky_head
+    head.camera.configure(roi=Roi(0, 0, 200, 100))
+    _destroy_acquirers()
+    assert head.camera.connection().lost_since is not None  # found lost without a call that fails
+    status = head.status()
+    assert status.health["camera"].ok and status.health["camera"].connected
+    assert status.camera["settings"]["roi"] == {"offset_x": 0, "offset_y": 0, "width": 200, "height": 100}
+    assert head.camera.grab(1)[0].image.shape == (100, 200)
+
+
+def test_a_simulated_camera_is_always_connected(tmp_path):
+    head = Instrument.from_config(load_config(None))
+    assert head.camera.connection().connected
+    head.camera.reconnect(wait_for_backoff=True)  # nothing to reconnect: no error, nothing opened
+    assert head.camera.connection().lost_since is None

@@ -13,6 +13,8 @@ from typing import Literal
 
 import numpy as np
 
+from drivers.serial_link import Reconnectable
+
 PixelFormat = Literal["Mono8", "Mono10", "Mono12", "Mono16"]
 PIXEL_FORMATS: tuple[str, ...] = ("Mono8", "Mono10", "Mono12", "Mono16")
 BIT_DEPTH = {"Mono8": 8, "Mono10": 10, "Mono12": 12, "Mono16": 16}
@@ -85,11 +87,15 @@ class Frame:
         }
 
 
-class Camera(abc.ABC):
+class Camera(Reconnectable, abc.ABC):
     """A camera that can be configured and asked for frames.
 
     Implementations: :class:`drivers.camera.genicam.GenicamCamera` (harvesters + a GenTL producer) and
     :class:`drivers.camera.simulated.SimulatedCamera` (renders the instrument simulator).
+
+    ``connection()`` and ``reconnect(*, wait_for_backoff)`` are the stage's and the light's
+    (:class:`~drivers.serial_link.Reconnectable`): the instrument finds a lost camera again between uses. A camera
+    without a link to lose (the simulated one) is always connected.
     """
 
     @abc.abstractmethod

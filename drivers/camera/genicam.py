@@ -44,6 +44,7 @@ from drivers.errors import (
     NotConnected,
     ProtocolError,
 )
+from drivers.link import LinkState, Outage
 
 _DEVICE = "camera"
 # Slice of a frame wait: how quickly stop() from another thread ends a grab.
@@ -258,8 +259,9 @@ class GenicamCamera(Camera):
     -----
     :meth:`open` puts the camera in a known state: ``AcquisitionMode=Continuous`` where writable, a Mono pixel
     format (Mono8 if the current one is not Mono), and software trigger if the camera has one, free-running
-    otherwise. When the device is lost, calls raise :class:`~drivers.errors.ConnectionLost`; a later
-    :meth:`open` reconnects and reapplies the settings in force before the loss.
+    otherwise. When the device is lost, calls raise :class:`~drivers.errors.ConnectionLost`; :meth:`reconnect`
+    (with the serial links' back-off, :class:`drivers.link.Outage`) or :meth:`open` connects again and reapplies
+    the settings in force before the loss. The camera never reconnects by itself in the middle of a call.
 
     In free-running mode :meth:`grab` first discards frames that were already waiting, so each frame it
     returns was completed after the call.
@@ -279,6 +281,8 @@ class GenicamCamera(Camera):
         self._dev: GenicamDevice | None = None
         self._info: CameraInfo | None = None
         self._lost = False
+        self._outage = Outage(_DEVICE)
+        # The settings in force, reapplied by a reconnection; None before the first open and after close().
         self._applied: CameraSettings | None = None
         self._lock = threading.RLock()
         self._abort = threading.Event()
@@ -288,32 +292,35 @@ class GenicamCamera(Camera):
 
     # -- connection ------------------------------------------------------------------------------------------
     def open(self) -> None:
+        """Connect (idempotent), or connect again after a loss; an open by hand ends an outage unlogged."""
         with self._lock:
-            restore = None
-            if self._ia is not None:
-                if not self._lost and self._ia.is_valid():
-                    return
-                restore = self._applied
-                self._release()
-            with _PRODUCERS_LOCK:
-                producer = _producer(self.cti)
-                try:
-                    self._ia, self._dev = producer.connect(self, self.device)
-                except BaseException:
-                    producer.reset_if_unused()
-                    raise
-            self._nm = self._ia.remote_device.node_map
+            self._connect()
+            self._outage.clear()
+
+    def _connect(self) -> None:
+        if self._ia is not None and not self._lost and self._ia.is_valid():
+            return
+        restore = self._applied
+        self._release()
+        with _PRODUCERS_LOCK:
+            producer = _producer(self.cti)
             try:
-                self._info = self._read_info()
-                self._normalise()
-                if restore is not None:
-                    self._configure(exposure_us=None if math.isnan(restore.exposure_us) else restore.exposure_us,
-                                    gain_db=None if math.isnan(restore.gain_db) else restore.gain_db,
-                                    pixel_format=restore.pixel_format, roi=restore.roi, trigger=restore.trigger)
-                self._applied = self._settings()
+                self._ia, self._dev = producer.connect(self, self.device)
             except BaseException:
-                self._release()
+                producer.reset_if_unused()
                 raise
+        self._nm = self._ia.remote_device.node_map
+        try:
+            self._info = self._read_info()
+            self._normalise()
+            if restore is not None:
+                self._configure(exposure_us=None if math.isnan(restore.exposure_us) else restore.exposure_us,
+                                gain_db=None if math.isnan(restore.gain_db) else restore.gain_db,
+                                pixel_format=restore.pixel_format, roi=restore.roi, trigger=restore.trigger)
+            self._applied = self._settings()
+        except BaseException:
+            self._release()
+            raise
 
     def close(self) -> None:
         try:
@@ -323,6 +330,7 @@ class GenicamCamera(Camera):
         with self._lock:
             self._release()
             self._applied = None
+            self._outage.clear()  # a closed camera is not lost
 
     def _release(self) -> None:
         if self._ia is not None:
@@ -331,8 +339,38 @@ class GenicamCamera(Camera):
         self._ia = self._nm = None
         self._lost = False
 
+    def connection(self) -> LinkState:
+        """Connected, or lost since when, how often tried and when next (:class:`~drivers.link.LinkState`).
+
+        Takes no lock (a status read must not wait for a running grab); an acquirer found dead here is a loss.
+        """
+        ia = self._ia
+        if ia is not None and (self._lost or not ia.is_valid()):
+            self._found_lost("image acquirer no longer valid", "connection")
+        if self._outage.active:
+            return self._outage.state()
+        return LinkState(connected=ia is not None, error="" if ia is not None else "not open")
+
+    def reconnect(self, *, wait_for_backoff: bool = False) -> None:
+        """Connect the lost device again and reapply the settings in force before the loss; nothing to do while
+        connected.
+
+        ``wait_for_backoff`` and the errors are :meth:`drivers.link.Outage.attempt`'s (the serial links' rule):
+        ``ConnectionLost`` naming why the attempt failed; :class:`~drivers.errors.NotConnected` for a camera that
+        was never opened or was closed (``open()`` it).
+        """
+        with self._lock:
+            if self.connection().connected:
+                return
+            if not self._outage.active:
+                raise NotConnected("camera is not open; call open()", device=_DEVICE, command="reconnect")
+            self._outage.attempt(self._connect, wait_for_backoff=wait_for_backoff)
+
     def _require(self, what: str) -> ImageAcquirer:
         if self._ia is None:
+            if self._outage.active:  # a reconnection attempt failed
+                raise NotConnected(f"{self._outage.message()} and not reconnected yet ({self._outage.error})",
+                                   device=_DEVICE, command=what)
             raise NotConnected("camera is not open; call open()", device=_DEVICE, command=what)
         if self._lost or not self._ia.is_valid():
             raise self._lost_error(what)
@@ -341,8 +379,14 @@ class GenicamCamera(Camera):
     def _lost_error(self, what: str, progress: str = "", cause: object = None) -> ConnectionLost:
         self._lost = True
         because = f" ({cause})" if cause else ""
-        return ConnectionLost(f"device {self._name()} is gone{progress}; call open() to reconnect{because}",
-                              device=_DEVICE, command=what)
+        self._found_lost(cause or "image acquirer no longer valid", what)
+        return ConnectionLost(f"device {self._name()} is gone{progress}; reconnect() or open() connects it "
+                              f"again{because}", device=_DEVICE, command=what)
+
+    def _found_lost(self, cause: object, what: str) -> None:
+        # Only a camera that was open is lost: a failure inside the first open() is that call's own failure.
+        if self._applied is not None:
+            self._outage.begin(f"device {self._name()}", cause, what)
 
     def _name(self) -> str:
         return _describe(self._dev) if self._dev else repr(self.device)
