@@ -62,7 +62,7 @@ class EmergencyStop(Model):
 class DeviceHealth(Model):
     ok: bool = Field(description="The device answered the status read.")
     message: str = Field("", description="Its error when it did not.")
-    connected: bool = Field(True, description="False while the link to the controller is lost.")
+    connected: bool = Field(True, description="False while the link to the device (controller, camera) is lost.")
     lost_since: float | None = Field(None, description="When the link was lost (Unix time, s); null while connected.")
     reconnect_attempts: int = Field(0, description="Failed reconnection attempts since the link was lost.")
     retry_in_s: float = Field(0.0, description="When a status read tries to reconnect again, s (a job, a command "

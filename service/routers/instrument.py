@@ -119,13 +119,14 @@ def snapshot(
                     headers={"X-Frame-Id": str(frame.frame_id), "X-Exposure-Us": f"{frame.exposure_us:g}"})
 
 
-@router.post("/reconnect", response_model=InstrumentStatus, summary="Reconnect lost stage and light controllers",
+@router.post("/reconnect", response_model=InstrumentStatus, summary="Reconnect the lost camera, stage and light",
              responses=error_responses(401, 403, 409, 502, 504))
 def reconnect(key: KeyRecord = Depends(operator), svc: Service = Depends(service)) -> InstrumentStatus:
-    """Open the link to every controller whose link was lost again, now, and repeat its handshake (a status read
-    also tries, at most every few seconds; a job or command tries when it starts). 502 naming the devices still
-    lost, with why; 409 while a job holds the hardware. Nothing moves: a controller that was restarted reports the
-    stage unreferenced until it is homed (a Z-sweep homes it, with a warning)."""
+    """Open the link to every device whose link was lost again, now, and repeat its handshake (the camera gets the
+    settings it had back; a status read also tries, at most every few seconds; a job or command tries when it
+    starts). 502 naming the devices still lost, with why; 409 while a job holds the hardware. Nothing moves: a
+    controller that was restarted reports the stage unreferenced until it is homed (a Z-sweep homes it, with a
+    warning)."""
     still_lost = svc.instrument.reconnect(DIRECT_OWNER, _direct_wait_s(svc.instrument))
     svc.store.record(key.id, "instrument.reconnected", None,
                      f"still lost: {', '.join(still_lost)}" if still_lost else "every device connected")
