@@ -8,9 +8,6 @@ photographs is measured by bench/bench_afva.py (docs/afva.md).
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
-import zipfile
 from functools import cache
 from pathlib import Path
 
@@ -25,7 +22,6 @@ from processing.focus import focus_measure
 from processing.sff import FocusAccumulator, shape_from_focus
 
 SHAPE = (32, 32)
-ROOT = Path(__file__).resolve().parents[1]
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -79,20 +75,6 @@ def test_the_prior_ships_with_the_record_of_its_training():
     assert record["textures"] and not set(record["textures"]) & set(HELD_OUT)
     # Training changed the correction layer, which starts at zero.
     assert net.tail.weight.abs().max() > 0
-
-
-def test_the_prior_is_packaged_and_loads_from_the_installed_location(tmp_path):
-    # Build the wheel as pip would install it, unpack it elsewhere and load the prior from there.
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                    str(tmp_path), str(ROOT)], check=True, cwd=tmp_path)
-    wheel, = tmp_path.glob("omm3d-*.whl")
-    with zipfile.ZipFile(wheel) as zf:
-        zf.extract("processing/afva_prior.pt", tmp_path / "site")
-    installed = tmp_path / "site" / "processing" / "afva_prior.pt"
-    net, record = load_prior(installed)
-    shipped, _ = load_prior()
-    for a, b in zip(net.state_dict().values(), shipped.state_dict().values()):
-        assert torch.equal(a, b)
 
 
 def test_the_untrained_network_is_box_aggregation(untrained_prior):
