@@ -1,7 +1,8 @@
 """Simulated bursts for training and evaluating super-resolution (bench/train_superres.py, bench/bench_superres.py).
 
-High-resolution sources are photographs and textures that ship inside scikit-image's wheel (nothing is downloaded)
-and the simulator's procedural texture; a burst is made by the forward model of ``processing.superres.forward``
+High-resolution sources are photographs and textures that ship inside installed wheels (scikit-image's, plus
+matplotlib's sample data: a portrait and a terrain height map; nothing is downloaded) and the simulator's
+procedural texture; a burst is made by the forward model of ``processing.superres.forward``
 (shift, PSF, pixel integration, decimation) and exposed by the simulator's sensor (shot + read noise, 8 bit).
 Held-out images are never used for training.
 """
@@ -22,17 +23,31 @@ from processing.superres.forward import degrade  # noqa: E402
 
 TRAIN_IMAGES = ("astronaut", "coffee", "chelsea", "rocket", "coins", "grass", "gravel", "text", "page", "clock",
                 "immunohistochemistry", "hubble_deep_field", "retina", "cell", "microaneurysms", "logo",
-                "checkerboard", "shepp_logan_phantom")
+                "checkerboard", "shepp_logan_phantom", "motorcycle", "grace_hopper", "jacksboro_dem")
 HELDOUT_IMAGES = ("camera", "moon", "brick")
 TRAIN_TEXTURE_SEEDS = tuple(range(8))
 HELDOUT_TEXTURE_SEEDS = (1000,)
 
 
-def load_gray(name: str) -> np.ndarray:
-    """A scikit-image bundled image as float32 grayscale in [0, 1]."""
+def _wheel_image(name: str) -> np.ndarray:
+    """A bundled image by name: scikit-image's ``skimage.data`` or one of the few others installed wheels ship."""
     import skimage.data
 
-    im = np.asarray(getattr(skimage.data, name)())
+    if name == "motorcycle":  # the left view of the stereo pair (the right one is nearly the same picture)
+        return skimage.data.stereo_motorcycle()[0]
+    if name not in ("grace_hopper", "jacksboro_dem"):
+        return np.asarray(getattr(skimage.data, name)())
+    from matplotlib import cbook  # matplotlib's sample data: only the training uses these two (surfalize needs it)
+
+    if name == "grace_hopper":
+        return cv2.cvtColor(cv2.imread(cbook.get_sample_data("grace_hopper.jpg", asfileobj=False)), cv2.COLOR_BGR2RGB)
+    # jacksboro_dem: a terrain height map (USGS), the nearest thing to a measured surface that a wheel ships
+    return cbook.get_sample_data("jacksboro_fault_dem.npz")["elevation"]
+
+
+def load_gray(name: str) -> np.ndarray:
+    """A bundled image (``skimage.data`` or another installed wheel's) as float32 grayscale in [0, 1]."""
+    im = _wheel_image(name)
     if im.ndim == 3:
         im = cv2.cvtColor(im[..., :3].astype(np.uint8), cv2.COLOR_RGB2GRAY)
     im = im.astype(np.float32)
