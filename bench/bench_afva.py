@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from benchdoc import write_section
+from benchdoc import BENCHMARKS_MD, write_section
 
 from drivers.sim import render_focus_stack, surfaces
 from processing.afva import aggregate_focus_volume
@@ -349,7 +349,7 @@ def main() -> None:
         tmp.write_text(json.dumps(out, indent=1))
         os.replace(tmp, RESULTS / f"{args.part}.json")
     if args.write:
-        write_section(ROOT / "docs" / "benchmarks.md", _section())
+        write_section(BENCHMARKS_MD, _section())
     if not args.part and not args.write:
         parser.error("give a part and/or --write")
 

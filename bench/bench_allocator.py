@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.benchdoc import write_section  # noqa: E402
+from bench.benchdoc import publish  # noqa: E402
 
 CHILD = """
 import json, resource, sys, time
@@ -82,10 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         walls = "1" if mode == "default" else (f"{statistics.median(wall_ratio):.2f} "
                                                f"({min(wall_ratio):.2f}-{max(wall_ratio):.2f})")
         lines.append(f"| {mode} | {cpu:.3f} | {wall:.3f} | {faults:.0f} | {ratios} | {walls} |")
-    section = "\n".join(lines)
-    print(section)
-    if args.write:
-        write_section(ROOT / "docs" / "benchmarks.md", section)
+    publish("\n".join(lines), write=args.write)
     return 0
 
 

@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench_service import CONFIG, SPEC  # noqa: E402
-from benchdoc import write_section  # noqa: E402
+from benchdoc import publish  # noqa: E402
 from service.client import Client  # noqa: E402
 from tests.dask_support import Cluster  # noqa: E402
 from tests.test_api_support import ServerProcess  # noqa: E402
@@ -181,10 +181,7 @@ def main() -> None:
         "of what workers on machines of their own give.",
         "",
     ]
-    text = "\n".join(lines)
-    print(text)
-    if not args.no_write:
-        write_section(REPO / "docs" / "benchmarks.md", text)
+    publish("\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.benchdoc import write_section  # noqa: E402
+from bench.benchdoc import publish  # noqa: E402
 from processing.eff import edge_from_focus  # noqa: E402
 from processing.sff import shape_from_focus  # noqa: E402
 
@@ -148,10 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         "<= 0.6x and EFF <= 0.3x the textbook's time in the same run. The peak memory of the streaming calls does",
         "not include the input stack (the caller's); the textbook's includes its K-slice float32 focus volume.",
     ]
-    text = "\n".join(lines)
-    print(text)
-    if args.write:
-        write_section(Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md", text + "\n\n")
+    publish("\n".join(lines), write=args.write)
     return 0
 
 

@@ -27,7 +27,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from bench_sim import blur_baseline
 from bench_sim import versus_baseline as _versus_baseline_ms
-from benchdoc import write_section
+from benchdoc import publish
 
 from drivers.sim import SensorModel, surfaces
 from drivers.sim.mla import MlaOptics
@@ -294,10 +294,7 @@ def main() -> None:
         *body,
         "",
     ]
-    text = "\n".join(lines)
-    print(text)
-    if not args.no_write:
-        write_section(REPO / "docs" / "benchmarks.md", text)
+    publish("\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ sys.path.insert(0, str(REPO))
 
 from bench_service import CONFIG  # noqa: E402
 from bench_stop_latency import SWEEP, sweeps_running  # noqa: E402
-from benchdoc import write_section  # noqa: E402
+from benchdoc import publish  # noqa: E402
 from tests.test_api_support import ServerProcess, wait_for  # noqa: E402
 
 READS = ("/api/v1/jobs", "/api/v1/instrument")
@@ -144,12 +144,9 @@ def main() -> None:
             ratio = np.percentile(values, 99) / np.percentile(idle["timings"][path], 99)
             lines.append(f"| {phase} | `GET {path.removeprefix('/api/v1')}` | {len(values)} | {percentiles(values)} "
                          f"| {ratio:.2f} | {len(result['errors'])} | {result['events']} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
+    publish("\n".join(lines), write=not args.no_write)
     if busy["errors"] or idle["errors"]:
         print("errors:", *(idle["errors"] + busy["errors"])[:10], sep="\n  ")
-    if not args.no_write:
-        write_section(REPO / "docs" / "benchmarks.md", text)
 
 
 if __name__ == "__main__":

@@ -37,7 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench import realoptics_data as data  # noqa: E402
-from bench.benchdoc import write_section  # noqa: E402
+from bench.benchdoc import publish  # noqa: E402
 from processing.eff import edge_from_focus  # noqa: E402
 from processing.focus import focus_measure  # noqa: E402
 from processing.sff import rejection_counts, shape_from_focus  # noqa: E402
@@ -172,9 +172,7 @@ def main() -> None:
             return
         print(f"{cases[-1]['name']}: {time.perf_counter() - t0:.1f} s (data, refocusing, SFF and EFF)", flush=True)
     text = section(cases, ".venv/bin/python bench/bench_realoptics.py" + (" --write" if args.write else ""))
-    print(text)
-    if args.write:
-        write_section(Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md", text)
+    publish(text, write=args.write)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench import realtex_data as data  # noqa: E402
 from bench.bench_focus import textbook_shape_from_focus  # noqa: E402
-from bench.benchdoc import write_section  # noqa: E402
+from bench.benchdoc import BENCHMARKS_MD, publish  # noqa: E402
 from processing.eff import edge_from_focus  # noqa: E402
 from processing.sff import shape_from_focus  # noqa: E402
 
@@ -182,11 +182,9 @@ def main(argv: list[str] | None = None) -> int:
         "",
         tables(rows),
     ])
-    print(text)
+    publish(text, write=args.write)
     if args.write:
-        docs = Path(__file__).resolve().parents[1] / "docs"
-        write_section(docs / "benchmarks.md", text + "\n\n")
-        plot_calibration(rows, docs / "sff_calibration.png")
+        plot_calibration(rows, BENCHMARKS_MD.parent / "sff_calibration.png")
     return 0
 
 

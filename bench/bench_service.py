@@ -31,7 +31,7 @@ from drivers.instrument import Instrument  # noqa: E402
 from service.client import Client  # noqa: E402
 from tests.test_api_support import ServerProcess  # noqa: E402
 
-from benchdoc import write_section as _write_section  # noqa: E402  (bench_sim, bench_superres import it from here)
+from benchdoc import publish  # noqa: E402
 
 CONFIG = """
 name = "benchmark head"
@@ -127,10 +127,7 @@ def main() -> None:
         "1.15-1.16 against 1.18.",
         "",
     ]
-    text = "\n".join(lines)
-    print(text)
-    if not args.no_write:
-        _write_section(REPO / "docs" / "benchmarks.md", text)
+    publish("\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

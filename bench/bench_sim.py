@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_service import _write_section  # noqa: E402
+from benchdoc import publish  # noqa: E402
 
 from drivers.sim import MicroscopeOptics, SensorModel, Vibration, surfaces  # noqa: E402
 from drivers.sim.filters import shift_image  # noqa: E402
@@ -118,10 +118,7 @@ def main() -> None:
         lines.append(f"| {name} (render + noise + jitter) | {ms:.1f} | {base:.2f} | {ratio:.0f} | < 50 ms |")
     for name, ms, base, ratio in ei:
         lines.append(f"| {name} (ray cast + noise) | {ms:.0f} | {base:.1f} | {ratio:.0f} | < 1000 ms |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if not args.no_write:
-        _write_section(REPO / "docs" / "benchmarks.md", text)
+    publish("\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench_service import CONFIG  # noqa: E402
-from benchdoc import write_section  # noqa: E402
+from benchdoc import publish  # noqa: E402
 from tests.test_api_support import ServerProcess, wait_for  # noqa: E402
 
 SWEEP = {"kind": "zsweep", "z_um": {"start": 0.0, "stop": 300.0, "step": 1.0}, "light": {"A": 50},
@@ -176,10 +176,7 @@ def main() -> None:
         lines.append(f"| {phase} | {name} | {summary(values)} | {ratio} |")
     lines += ["", "The stop that ends a sweep waits for the frame being grabbed to end and reads the status it returns; "
               "the stage stop and the light off are commanded before that wait."]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if not args.no_write:
-        write_section(REPO / "docs" / "benchmarks.md", text)
+    publish("\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO))
 
 from service import store as new_store  # noqa: E402
 
-from benchdoc import write_section  # noqa: E402
+from benchdoc import BENCHMARKS_MD, write_section  # noqa: E402
 
 BASELINE = "2cb5b70"
 TOTAL = "all of the above, one job each"
@@ -136,7 +136,7 @@ def main() -> None:
     print(table)
     if args.write:
         load = open("/proc/loadavg").read().split()[0] if Path("/proc/loadavg").exists() else "?"
-        write_section(REPO / "docs" / "benchmarks.md", f"""## Job store (issue 15)
+        write_section(BENCHMARKS_MD, f"""## Job store (issue 15)
 
 Per-operation time of the job store on SQLite, the SQLAlchemy Core store (one schema for SQLite and PostgreSQL)
 against the sqlite3 store it replaced ({BASELINE}), both in one process, {args.rounds} interleaved rounds of

@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_service import _write_section  # noqa: E402
+from benchdoc import publish  # noqa: E402
 from superres_data import make_burst, sources  # noqa: E402
 
 from drivers.sim import MicroscopeOptics, SensorModel, Vibration, render_focus_stack, surfaces  # noqa: E402
@@ -297,10 +297,7 @@ def main() -> None:
         *speed,
         "",
     ]
-    text = "\n".join(lines) + "\n"  # a blank line before the next section's heading
-    print(text)
-    if not args.no_write:
-        _write_section(REPO / "docs" / "benchmarks.md", text)
+    publish("\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

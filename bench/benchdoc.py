@@ -4,6 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+BENCHMARKS_MD = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
+
+
+def publish(section: str, *, write: bool) -> None:
+    """Print this benchmark's section and, with ``write``, put it into docs/benchmarks.md (:func:`write_section`)."""
+    print(section)
+    if write:
+        write_section(BENCHMARKS_MD, section)
+
 
 def write_section(path: Path, section: str) -> None:
     """Replace this benchmark's section of the shared file, keeping the others."""
