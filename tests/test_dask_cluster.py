@@ -155,6 +155,9 @@ def test_a_programs_evaluation_and_a_job_evaluation_run_on_the_cluster(server, c
     assert [c.model_dump(mode="json") for c in again.characteristics] == here.characteristics
     [measured], [expected] = run.characteristics, here.characteristics
     assert (measured.name, measured.verdict) == (expected["name"], expected["verdict"]) == ("step.height", "ok")
+    # The run evaluated its in-memory float32 map, `here` the map read back from depth.x3p: the same heights up to
+    # float32 rounding, whose step at 30 um is 3.6e-6 um (eps 1.19e-7 x 30); they differed in one run of the module.
+    # 1e-5 um is about three such steps.
     assert abs(measured.value - expected["value"]) < 1e-5, (measured, expected)
     assert again.verdict == run.verdict == here.verdict == "ok"
 
