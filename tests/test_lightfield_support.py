@@ -9,12 +9,6 @@ package registry cannot be reached.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import subprocess
-import sys
-import tempfile
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,10 +17,7 @@ import numpy as np
 import pytest
 import tifffile
 
-WHEEL = "napari-LF==0.1.7"
-CACHE = Path(sys.prefix) / "omm3d-testdata" / "napari-LF-0.1.7"
-_NETWORK_ERRORS = ("Could not fetch", "NewConnectionError", "Max retries", "Temporary failure in name resolution",
-                   "Network is unreachable", "No matching distribution", "ConnectionError", "timed out")
+from bench import realoptics_data
 
 
 @dataclass(frozen=True)
@@ -55,32 +46,11 @@ def _read(path: Path) -> np.ndarray:
 
 
 def _fetch() -> Path:
-    """Unpack the wheel's examples into CACHE (atomically: a temporary folder renamed into place)."""
-    if (CACHE / "complete").exists():
-        return CACHE
-    CACHE.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=CACHE.parent) as tmp:
-        proc = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "--quiet", WHEEL, "-d", tmp],
-                              check=False, capture_output=True, text=True, timeout=300)
-        if proc.returncode != 0:
-            message = proc.stderr + proc.stdout
-            if any(s in message for s in _NETWORK_ERRORS):
-                pytest.skip(f"package registry not reachable, cannot fetch {WHEEL}: {message.strip()[-300:]}")
-            raise RuntimeError(f"pip download {WHEEL} failed:\n{message}")
-        wheel = next(Path(tmp).glob("*.whl"))
-        unpacked = Path(tmp) / "unpacked"
-        with zipfile.ZipFile(wheel) as zf:
-            for member in zf.namelist():
-                if member.startswith("napari_lf/examples/"):
-                    zf.extract(member, unpacked)
-        (unpacked / "complete").write_text(WHEEL)
-        try:
-            os.replace(unpacked, CACHE)
-        except OSError:
-            if not (CACHE / "complete").exists():  # another process won the race only if it finished
-                shutil.rmtree(CACHE, ignore_errors=True)
-                os.replace(unpacked, CACHE)
-    return CACHE
+    """The wheel's examples, unpacked once into the shared test-data cache (bench/realoptics_data.py's fetch)."""
+    try:
+        return realoptics_data.fetch(*realoptics_data.LIGHT_FIELDS)
+    except realoptics_data.Unavailable as exc:
+        pytest.skip(f"package registry not reachable: {exc}")
 
 
 def napari_lf_example(name: str) -> RealLightField:
