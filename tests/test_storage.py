@@ -141,7 +141,9 @@ def test_a_job_cut_off_by_a_crash_is_published_when_its_instance_starts_again(tm
         objects = _job_objects(s3, bucket, job_id, "crash")
         files = json.loads(objects.pop("manifest.json"))["files"]
         local = tmp_path / "data" / "jobs" / job_id
-        assert set(files) == set(objects) == {q.relative_to(local).as_posix() for q in local.rglob("*") if q.is_file()}
+        # The kill may leave an atomic write's temporary file (.tmp-...); it is never published.
+        assert set(files) == set(objects) == {q.relative_to(local).as_posix() for q in local.rglob("*")
+                                              if q.is_file() and not q.name.startswith(".tmp-")}
         assert sum(name.startswith("raw/frame_") for name in files) >= 6
         with second.http() as http:
             assert http.get(f"/api/v1/jobs/{job_id}").json()["state"] == "interrupted"
